@@ -1,0 +1,125 @@
+"""The ``pmint`` command: ``pmint demo``, ``pmint render SCENE -o out.exr``, ``pmint info``.
+
+The command sets up a working LLVM before anything imports drjit (see
+:mod:`pmint.llvm`), so it works on machines whose default libLLVM is broken.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import sys
+import time
+
+
+def _repo_scenes() -> pathlib.Path:
+    here = pathlib.Path(__file__).resolve()
+    for parent in here.parents:
+        if (parent / "scenes").is_dir():
+            return parent / "scenes"
+    return pathlib.Path("scenes")
+
+
+DEMO_SCENE = "cornell-box-spheres.xml"
+
+
+def _setup(variant: str):
+    import _pmint_llvm  # noqa: F401  (sets DRJIT_LIBLLVM_PATH before drjit loads)
+    import mitsuba as mi
+    import pmint  # noqa: F401  (registers the integrators)
+    mi.set_variant(variant)
+    return mi
+
+
+def _write(mi, image, out: pathlib.Path):
+    out.parent.mkdir(parents=True, exist_ok=True)
+    mi.util.write_bitmap(str(out), image, write_async=False)
+    png = out.with_suffix(".png")
+    mi.util.write_bitmap(str(png), image, write_async=False)
+    return png
+
+
+def cmd_render(args) -> int:
+    scene_path = pathlib.Path(args.scene)
+    if not scene_path.exists():
+        candidate = _repo_scenes() / args.scene
+        if not candidate.exists():
+            print(f"pmint: scene file not found: {args.scene}", file=sys.stderr)
+            return 2
+        scene_path = candidate
+    mi = _setup(args.variant)
+    params = {}
+    if args.res:
+        params["res"] = str(args.res)
+    if args.integrator:
+        params["integrator"] = args.integrator
+    try:
+        scene = mi.load_file(str(scene_path), **params)
+    except Exception as e:  # Mitsuba reports XML errors with file and line
+        print(f"pmint: cannot load {scene_path}: {e}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    image = mi.render(scene, spp=args.spp, seed=args.seed)
+    import drjit as dr
+    dr.eval(image)
+    dr.sync_thread()
+    dt = time.perf_counter() - t0
+    png = _write(mi, image, pathlib.Path(args.output))
+    integ = scene.integrator()
+    print(f"pmint: rendered {scene_path.name} with {type(integ).__name__} in {dt:.2f} s "
+          f"-> {args.output}, {png}")
+    stats = getattr(integ, "stats", None)
+    if stats:
+        for k, v in stats.items():
+            if k != "scene":
+                print(f"  {k}: {v}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    args.scene = DEMO_SCENE
+    args.integrator = args.integrator or None
+    return cmd_render(args)
+
+
+def cmd_info(args) -> int:
+    import _pmint_llvm
+    print("DRJIT_LIBLLVM_PATH =", os.environ.get("DRJIT_LIBLLVM_PATH"))
+    print("working LLVM candidates:", _pmint_llvm.candidates())
+    mi = _setup(args.variant)
+    import drjit as dr
+    import pmint
+    print("mitsuba", mi.__version__, "drjit", dr.__version__, "LLVM", dr.detail.llvm_version())
+    print("integrators:", ", ".join(pmint.INTEGRATORS))
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="pmint", description=__doc__.splitlines()[0])
+    ap.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default llvm_ad_rgb)")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    for name in ("render", "demo"):
+        sp = sub.add_parser(name, help="render a scene" if name == "render" else
+                            f"render the demo scene ({DEMO_SCENE}) with photonmapper")
+        if name == "render":
+            sp.add_argument("scene", help="Mitsuba XML scene (path, or a name in scenes/)")
+        sp.add_argument("-o", "--output", default="out/demo.exr" if name == "demo" else "out.exr",
+                        help="output EXR (a tonemapped PNG is written beside it)")
+        sp.add_argument("--spp", type=int, default=0, help="samples per pixel (0: the scene's)")
+        sp.add_argument("--res", type=int, default=0, help="image width = height (scenes' $res)")
+        sp.add_argument("--seed", type=int, default=0)
+        sp.add_argument("--integrator", default=None, help="override the scene's $integrator")
+    sub.add_parser("info", help="print the LLVM, Mitsuba and Dr.Jit set-up")
+    args = ap.parse_args(argv)
+    try:
+        return {"render": cmd_render, "demo": cmd_demo, "info": cmd_info}[args.cmd](args)
+    except Exception as e:
+        from .llvm import LLVMError
+        if isinstance(e, LLVMError):
+            print(str(e), file=sys.stderr)
+            return 3
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

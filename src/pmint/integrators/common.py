@@ -1,0 +1,129 @@
+"""Machinery shared by pmint's integrators: film and camera rays, RNG, specular chains."""
+from __future__ import annotations
+
+import math
+import time
+
+import drjit as dr
+import mitsuba as mi
+
+from ..variants import require_supported
+
+
+def seed_hash(*values: int) -> int:
+    """Mix integers into a 32-bit seed (derived seeds for the passes of one render)."""
+    h = 0x811C9DC5
+    for v in values:
+        for byte in int(v & 0xFFFFFFFFFFFFFFFF).to_bytes(8, "little"):
+            h = ((h ^ byte) * 0x01000193) & 0xFFFFFFFF
+    return h
+
+
+class RNG:
+    """PCG32 streams for a batch, with the next_1d/next_2d interface of mi.Sampler."""
+
+    def __init__(self, n: int, seed: int):
+        self.pcg = mi.PCG32(n, initstate=mi.UInt64(seed_hash(seed, 1) << 16 | 0x9B),
+                            initseq=mi.UInt64(seed_hash(seed, 2)))
+
+    def next_1d(self, active=True):
+        return self.pcg.next_float32()
+
+    def next_2d(self, active=True):
+        return mi.Point2f(self.pcg.next_float32(), self.pcg.next_float32())
+
+
+class Film:
+    """One pass of camera samples on a sensor's film (one sample per pixel per pass)."""
+
+    def __init__(self, sensor: mi.Sensor):
+        self.sensor = sensor
+        self.film = sensor.film()
+        self.size = self.film.crop_size()
+        self.n_pixels = int(self.size[0] * self.size[1])
+        if self.film.sample_border():
+            raise ValueError("pmint: films with sample_border=true are not supported")
+
+    def camera_rays(self, seed: int, pass_index: int):
+        """Rays for one sample per pixel; returns (sampler, ray, weight, pixel position)."""
+        sampler = self.sensor.sampler().clone()
+        sampler.set_sample_count(1)
+        sampler.set_samples_per_wavefront(1)
+        sampler.seed(seed_hash(seed, pass_index, 0xCA3E), self.n_pixels)
+        ray, weight, pos = _sample_rays(self.sensor, sampler)
+        return sampler, ray, weight, pos
+
+    def new_block(self):
+        self.film.prepare([])
+        return self.film.create_block()
+
+    def put(self, block, pos, value):
+        """Splat camera-sample values (weight 1) into ``block``."""
+        rgb = _to_rgb(value)
+        channels = [rgb.x, rgb.y, rgb.z]
+        if mi.has_flag(self.film.flags(), mi.FilmFlags.Alpha):
+            channels.append(mi.Float(1.0))
+        channels.append(mi.Float(1.0))
+        block.put(pos, channels)
+
+    def develop(self, block):
+        self.film.put_block(block)
+        return self.film.develop()
+
+
+def _to_rgb(value):
+    if mi.is_monochromatic:
+        return mi.Color3f(value[0])
+    return value
+
+
+def _sample_rays(sensor: mi.Sensor, sampler: mi.Sampler):
+    """Primary rays, one per pixel (as Mitsuba's ADIntegrator.sample_rays with spp = 1)."""
+    film = sensor.film()
+    w, h = (int(c) for c in film.crop_size())
+    idx = dr.arange(mi.UInt32, w * h)
+    pix = mi.Vector2f(mi.Vector2u(idx % w, idx // w))
+    pos_f = pix + sampler.next_2d()
+    adjusted = pos_f / mi.ScalarVector2f(w, h)
+    aperture = sampler.next_2d() if sensor.needs_aperture_sample() else mi.Point2f(0.5)
+    t = mi.Float(sensor.shutter_open())
+    if sensor.shutter_open_time() > 0:
+        t += sampler.next_1d() * sensor.shutter_open_time()
+    ray, weight = sensor.sample_ray_differential(time=t, sample1=0.0, sample2=adjusted,
+                                                 sample3=aperture)
+    # With a box filter, splat at the pixel itself (Mitsuba does the same).
+    splat = (pix if film.rfilter().is_box_filter() else pos_f) + mi.Vector2f(film.crop_offset())
+    return ray, weight, splat
+
+
+def mis_power(n_a, pdf_a, n_b, pdf_b):
+    """Power heuristic (β = 2) with sample counts: weight of technique a."""
+    a = dr.square(n_a * pdf_a)
+    b = dr.square(n_b * pdf_b)
+    return dr.detach(dr.select(a > 0, a / (a + b), 0.0))
+
+
+def check_sensor(sensor: mi.Sensor) -> None:
+    name = type(sensor).__name__
+    if not isinstance(sensor, mi.Sensor):
+        raise TypeError(f"pmint: sensor must be a mitsuba Sensor, got {name}")
+
+
+class Timer:
+    def __init__(self):
+        self.t0 = time.perf_counter()
+
+    def elapsed(self) -> float:
+        dr.sync_thread()
+        return time.perf_counter() - self.t0
+
+
+def begin_render(scene, sensor):
+    """Common checks; returns the sensor object."""
+    require_supported()
+    if isinstance(sensor, int):
+        if not scene.sensors():
+            raise ValueError("pmint: the scene has no sensor")
+        sensor = scene.sensors()[sensor]
+    check_sensor(sensor)
+    return sensor

@@ -1,0 +1,309 @@
+"""Jensen's two-pass photon mapping (seed document, "Phase 2: Rendering with photon maps").
+
+Pass 1 traces a global map (L[S|D]*D) and a caustic map (L S+ D) with separate
+photon budgets. Pass 2 is distributed ray tracing from the camera that splits
+reflected radiance as the seed's table does, with f_r = f_r,D + f_r,S the
+non-delta and delta lobes of the BSDF:
+
+    f_r,S · L_i           recursion through delta lobes (up to max_specular_depth)
+    f_r,D · L_i,direct    emitter sampling + BSDF sampling, power-heuristic MIS
+    f_r,D · L_i,caustic   radiance estimate from the caustic map
+    f_r,D · L_i,indirect  final gathering: BSDF-sampled rays whose hits use the
+                          global map's radiance estimate (which holds direct light)
+"""
+from __future__ import annotations
+
+import logging
+
+import drjit as dr
+import mitsuba as mi
+
+from ..estimators import KERNELS, delta_context, knn_radiance, smooth_context
+from ..params import Params
+from ..scene_info import scene_features
+from ..search.grid import HashGrid
+from ..tracing.photons import trace_photons
+from .common import RNG, Film, begin_render, mis_power, seed_hash
+
+log = logging.getLogger("pmint")
+
+
+class PhotonMapper(mi.SamplingIntegrator):
+    r"""
+    .. _integrator-photonmapper:
+
+    Photon mapper (:monosp:`photonmapper`)
+    --------------------------------------
+
+    .. pluginparameters::
+
+     * - global_photons
+       - |int|
+       - Photon paths traced for the global map (0: no global map). (Default: 250000)
+     * - caustic_photons
+       - |int|
+       - Photon paths traced for the caustic map; only L S+ D records are kept
+         (0: no caustic map). (Default: 250000)
+     * - global_lookup_radius
+       - |float|
+       - Largest radius of a global-map lookup, relative to the radius of the
+         scene's bounding sphere. (Default: 0.05)
+     * - caustic_lookup_radius
+       - |float|
+       - Largest radius of a caustic-map lookup, relative like the above. (Default: 0.0125)
+     * - lookup_size
+       - |int|
+       - Photons per global-map estimate (k nearest within the lookup radius);
+         0 uses all photons within the radius. (Default: 120)
+     * - caustic_lookup_size
+       - |int|
+       - Photons per caustic-map estimate; 0 as above. (Default: 120)
+     * - min_photons
+       - |int|
+       - Estimates that find fewer photons than this are zero (seed: 5). (Default: 5)
+     * - kernel
+       - |string|
+       - Density-estimation kernel: ``box``, ``cone`` or ``epanechnikov``. (Default: box)
+     * - direct_samples
+       - |int|
+       - Emitter samples for direct illumination per camera vertex. (Default: 16)
+     * - glossy_samples
+       - |int|
+       - BSDF samples per camera vertex: final-gather rays, which also serve as the
+         BSDF-sampling technique of direct illumination. (Default: 32)
+     * - final_gather
+       - |bool|
+       - When false, show the global map's estimate at the first non-delta vertex
+         instead of gathering (fast preview; it shows why final gathering exists). (Default: true)
+     * - max_depth
+       - |int|
+       - Longest photon path in segments; -1 is unlimited (Russian roulette ends
+         paths, with a reported safety cap of 1024). (Default: -1)
+     * - rr_depth
+       - |int|
+       - Depth at which photon Russian roulette starts; 1 applies the seed's rule
+         q = min(1, max Φ_new / max Φ) at every bounce, keeping photon flux even. (Default: 1)
+     * - max_specular_depth
+       - |int|
+       - Delta bounces followed from the camera and by final-gather rays. (Default: 8)
+     * - hide_emitters
+       - |bool|
+       - Hide directly visible emitters. (Default: false)
+
+    ``spp`` of ``mi.render`` is the number of camera samples per pixel. Both maps are
+    traced once per render call with seeds derived from its ``seed``. What the scene
+    does not need is left out (no delta BSDF: no caustic map; no non-delta BSDF: no
+    photon maps at all) and reported in :attr:`stats` and the ``pmint`` logger.
+
+    .. tabs::
+
+        .. code-tab:: xml
+
+            <integrator type="photonmapper">
+                <integer name="global_photons" value="500000"/>
+                <integer name="caustic_photons" value="1000000"/>
+            </integrator>
+
+        .. code-tab:: python
+
+            {'type': 'photonmapper', 'global_photons': 500000, 'caustic_photons': 1000000}
+    """
+
+    def __init__(self, props=mi.Properties()):
+        super().__init__(props)
+        p = Params(props, "photonmapper")
+        self.global_photons = p.int("global_photons", 250_000, 0)
+        self.caustic_photons = p.int("caustic_photons", 250_000, 0)
+        self.global_lookup_radius = p.float("global_lookup_radius", 0.05, 0.0, 1e3, min_open=True)
+        self.caustic_lookup_radius = p.float("caustic_lookup_radius", 0.0125, 0.0, 1e3, min_open=True)
+        self.lookup_size = p.int("lookup_size", 120, 0)
+        self.caustic_lookup_size = p.int("caustic_lookup_size", 120, 0)
+        self.min_photons = p.int("min_photons", 5, 0)
+        self.kernel = p.choice("kernel", "box", KERNELS)
+        self.direct_samples = p.int("direct_samples", 16, 0)
+        self.glossy_samples = p.int("glossy_samples", 32, 0)
+        self.final_gather = p.bool("final_gather", True)
+        self.max_depth = p.int("max_depth", -1, 1, allow_infinite=True)
+        self.rr_depth = p.int("rr_depth", 1, 1)
+        self.max_specular_depth = p.int("max_specular_depth", 8, 0)
+        self.hide_emitters = p.bool("hide_emitters", False)
+        p.finish()
+        #: What the last render built and left out (for users and tests).
+        self.stats: dict = {}
+
+    # ------------------------------------------------------------------ maps
+    def build_maps(self, scene: mi.Scene, seed: int) -> dict:
+        """Trace the photon maps this scene needs; returns a dict of maps and grids."""
+        feat = scene_features(scene)
+        R = feat.radius
+        left_out = {}
+        maps = {"radius_global": self.global_lookup_radius * R,
+                "radius_caustic": self.caustic_lookup_radius * R}
+        want_global = self.global_photons > 0
+        want_caustic = self.caustic_photons > 0 and self.final_gather
+        if not feat.has_smooth:
+            left_out["global_map"] = left_out["caustic_map"] = \
+                "no non-delta BSDF in the scene: photons cannot be stored anywhere"
+            want_global = want_caustic = False
+        if want_caustic and not feat.has_delta:
+            left_out["caustic_map"] = "no delta BSDF in the scene: no L S+ D paths exist"
+            want_caustic = False
+        if self.caustic_photons > 0 and not self.final_gather and "caustic_map" not in left_out:
+            left_out["caustic_map"] = "final_gather is false: the global map holds caustics too"
+        if feat.n_emitters == 0:
+            left_out["global_map"] = left_out["caustic_map"] = "the scene has no emitter"
+            want_global = want_caustic = False
+        for name, (want, n, caustic_only, key) in {
+                "global_map": (want_global, self.global_photons, False, 1),
+                "caustic_map": (want_caustic, self.caustic_photons, True, 2)}.items():
+            if not want:
+                maps[name] = None
+                continue
+            pm = trace_photons(scene, n, seed=seed_hash(seed, key), max_depth=self.max_depth,
+                               rr_depth=self.rr_depth, caustic_only=caustic_only)
+            r = maps["radius_" + name.split("_")[0]]
+            maps[name] = pm
+            maps[name + "_grid"] = HashGrid(pm.position, 2.0 * r) if len(pm) else None
+            if len(pm) == 0:
+                left_out[name] = "photon tracing stored no photon (nothing reached a non-delta surface)"
+                maps[name] = None
+        for name, why in left_out.items():
+            log.info("photonmapper: no %s (%s)", name.replace("_", " "), why)
+        self.stats = {
+            "left_out": left_out,
+            "global_photons_stored": len(maps["global_map"]) if maps.get("global_map") else 0,
+            "caustic_photons_stored": len(maps["caustic_map"]) if maps.get("caustic_map") else 0,
+            "global_paths": self.global_photons if maps.get("global_map") else 0,
+            "caustic_paths": self.caustic_photons if maps.get("caustic_map") else 0,
+            "scene": feat,
+        }
+        return maps
+
+    # ------------------------------------------------------------------ render
+    def render(self, scene: mi.Scene, sensor=0, seed=0, spp: int = 0,
+               develop: bool = True, evaluate: bool = True):
+        sensor = begin_render(scene, sensor)
+        seed = int(seed[0]) if hasattr(seed, "__len__") else int(seed)
+        if spp == 0:
+            spp = sensor.sampler().sample_count()
+        with dr.suspend_grad():
+            maps = self.build_maps(scene, seed)
+            film = Film(sensor)
+            block = film.new_block()
+            for s in range(spp):
+                L, pos = self.camera_pass(scene, film, maps, seed, s)
+                film.put(block, pos, L)
+                dr.eval(block.tensor())
+            return film.develop(block)
+
+    def camera_pass(self, scene, film, maps, seed, index):
+        """One camera sample per pixel: walk delta chains, shade every non-delta vertex."""
+        sampler, ray, beta, pos = film.camera_rays(seed, index)
+        n = film.n_pixels
+        L = dr.zeros(mi.Spectrum, n)
+        active = dr.full(mi.Bool, True, n)
+        ctx_delta = delta_context()
+        rng = RNG(n, seed_hash(seed, index, 0x5A))
+        for depth in range(self.max_specular_depth + 1):
+            si = scene.ray_intersect(ray, active)
+            # ---------------- emission seen directly or through delta lobes ----------------
+            if depth > 0 or not self.hide_emitters:
+                L += dr.select(active, beta * si.emitter(scene).eval(si, active), 0.0)
+            active &= si.is_valid()
+            bsdf = si.bsdf(ray)
+            flags = bsdf.flags()
+            # ---------------- f_r,D part: direct, caustics, final gathering ----------------
+            smooth = active & mi.has_flag(flags, mi.BSDFFlags.Smooth)
+            idx = dr.compress(smooth)
+            if dr.width(idx):
+                si_v = dr.gather(mi.SurfaceInteraction3f, si, idx)
+                b_v = dr.gather(mi.Spectrum, beta, idx)
+                Lv = self.shade(scene, maps, si_v, seed_hash(seed, index, depth))
+                dr.scatter_add(L, b_v * Lv, idx)
+            # ---------------- f_r,S part: recursion through delta lobes ----------------
+            if depth == self.max_specular_depth:
+                break
+            delta = active & mi.has_flag(flags, mi.BSDFFlags.Delta)
+            bs, w = bsdf.sample(ctx_delta, si, rng.next_1d(), rng.next_2d(), delta)
+            beta = beta * w
+            active = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
+            ray = si.spawn_ray(si.to_world(bs.wo))
+            dr.eval(L, beta, active, ray)
+            if not dr.any(active):
+                break
+        return L * 1.0, pos
+
+    def estimate(self, maps, which, si, active=True):
+        """Radiance estimate of map ``which`` ('global' or 'caustic') at si (f_r,D part)."""
+        pm = maps.get(which + "_map")
+        if pm is None:
+            return mi.Spectrum(0.0)
+        k = self.lookup_size if which == "global" else self.caustic_lookup_size
+        L, _ = knn_radiance(pm, maps[which + "_map_grid"], si, si.bsdf(), k,
+                            maps["radius_" + which], self.min_photons, self.kernel, active)
+        return L
+
+    def shade(self, scene, maps, si, seed):
+        """f_r,D · L_i at camera vertices ``si`` (a compact batch)."""
+        n = dr.width(si.p)
+        if not self.final_gather:
+            return self.estimate(maps, "global", si)
+        bsdf = si.bsdf()
+        ctx = smooth_context()
+        rng = RNG(n, seed)
+        Nd, Ng = self.direct_samples, self.glossy_samples
+        out = dr.zeros(mi.Spectrum, n)
+        # ---------------- direct illumination: emitter sampling ----------------
+        for _ in range(Nd):
+            ds, em_w = scene.sample_emitter_direction(si, rng.next_2d(), True)
+            wo = si.to_local(ds.d)
+            f, pdf_b = bsdf.eval_pdf(ctx, si, wo, ds.pdf > 0)
+            mis = dr.select(ds.delta, 1.0, mis_power(Nd, ds.pdf, Ng, pdf_b))
+            out += dr.select(ds.pdf > 0, f * em_w * mis, 0.0) / Nd
+        # ---------------- caustics from the caustic map ----------------
+        out += self.estimate(maps, "caustic", si)
+        # ---------------- final gathering (and BSDF-sampled direct light) ----------------
+        for _ in range(Ng):
+            bs, w = bsdf.sample(ctx, si, rng.next_1d(), rng.next_2d())
+            ok = (bs.pdf > 0) & (dr.max(w, axis=0) > 0)
+            ray = si.spawn_ray(si.to_world(bs.wo))
+            si_y = scene.ray_intersect(ray, ok)
+            ds = mi.DirectionSample3f(scene, si_y, si)
+            pdf_e = scene.pdf_emitter_direction(si, ds, ok)
+            mis = mis_power(Ng, bs.pdf, Nd, pdf_e)
+            Le = si_y.emitter(scene).eval(si_y, ok)
+            out += dr.select(ok, w * Le * mis, 0.0) / Ng
+            out += w * self.gather(scene, maps, si_y, ray, ok & si_y.is_valid(), rng) / Ng
+        return out
+
+    def gather(self, scene, maps, si, ray, active, rng):
+        """Outgoing radiance at a final-gather hit: global map, through delta chains."""
+        out = dr.zeros(mi.Spectrum, dr.width(si.p))
+        beta = dr.full(mi.Spectrum, 1.0, dr.width(si.p))
+        ctx_delta = delta_context()
+        # After a delta chain, emission is L S+ D light, which the caustic map holds.
+        count_emission = maps.get("caustic_map") is None
+        for depth in range(self.max_specular_depth + 1):
+            if depth > 0:
+                si = scene.ray_intersect(ray, active)
+                if count_emission:
+                    out += dr.select(active, beta * si.emitter(scene).eval(si, active), 0.0)
+                active &= si.is_valid()
+            bsdf = si.bsdf(ray)
+            flags = bsdf.flags()
+            smooth = active & mi.has_flag(flags, mi.BSDFFlags.Smooth)
+            out += dr.select(smooth, beta * self.estimate(maps, "global", si, smooth), 0.0)
+            if depth == self.max_specular_depth:
+                break
+            delta = active & mi.has_flag(flags, mi.BSDFFlags.Delta)
+            if not dr.any(delta):
+                break
+            bs, w = bsdf.sample(ctx_delta, si, rng.next_1d(), rng.next_2d(), delta)
+            beta = beta * w
+            active = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
+            ray = si.spawn_ray(si.to_world(bs.wo))
+        return out
+
+    def to_string(self):
+        return (f"PhotonMapper[global_photons={self.global_photons}, "
+                f"caustic_photons={self.caustic_photons}, final_gather={self.final_gather}]")

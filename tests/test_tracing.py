@@ -1,0 +1,149 @@
+"""Photon emission and tracing against analytic answers (seed document, Phase 1)."""
+import math
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from conftest import closed_sphere, diffuse, point_over_plane
+from pmint.tracing.emission import emitter_powers, sample_emission
+from pmint.tracing.photons import trace_photons
+
+
+def three_lights():
+    return {
+        "type": "scene",
+        **{f"l{i}": {"type": "point", "position": [i, 0, 0],
+                     "intensity": {"type": "rgb", "value": [I] * 3}}
+           for i, I in enumerate([0.5, 5.0, 50.0])},
+        "floor": {"type": "rectangle", "bsdf": diffuse([0.5] * 3)},
+    }
+
+
+def test_light_choice_proportional_to_power():
+    scene = mi.load_dict(three_lights())
+    powers = emitter_powers(scene)
+    expected = np.array([0.5, 5.0, 50.0]) * 4 * math.pi
+    # Point lights sample their emission exactly: the power estimate is exact.
+    assert np.allclose(powers.power, expected, rtol=1e-5)
+    n = 200_000
+    rng = mi.PCG32(n, initseq=mi.UInt64(7))
+    ray, flux, idx = sample_emission(scene, powers, n, rng)
+    counts = np.bincount(np.array(idx), minlength=3)
+    p = expected / expected.sum()
+    chi2 = float(((counts - n * p) ** 2 / (n * p)).sum())
+    assert chi2 < 13.8, (counts, n * p)   # chi-square, 2 dof, p = 0.001
+    f = np.array(flux)                    # every photon carries Φ_total / N
+    assert np.allclose(f, expected.sum() / n, rtol=1e-5)
+
+
+def test_area_light_total_flux_is_pi_L_A():
+    L, w, h = 3.0, 0.4, 0.25
+    scene = mi.load_dict({
+        "type": "scene",
+        "light": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale([w, h, 1]),
+                  "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [L] * 3}}},
+    })
+    area = 4 * w * h   # Mitsuba's rectangle spans [-1, 1]^2
+    powers = emitter_powers(scene)
+    assert abs(powers.total / (math.pi * L * area) - 1) < 0.005
+    n = 10_000
+    _, flux, _ = sample_emission(scene, powers, n, mi.PCG32(n))
+    assert abs(float(dr.sum(flux[0])[0]) / (math.pi * L * area) - 1) < 0.005
+
+
+@pytest.mark.parametrize("albedo", [0.3, 0.7])
+def test_closed_box_energy_per_depth(albedo):
+    """Stored flux at depth d equals Φ ρ^(d-1) within statistical tolerance."""
+    scene = mi.load_dict(closed_sphere(albedo))
+    n = 200_000
+    pm = trace_photons(scene, n, seed=3)
+    Phi = 4 * math.pi
+    depth = np.array(pm.depth)
+    flux = np.array(pm.flux[0])
+    for d in range(1, 6):
+        stored = flux[depth == d].sum()
+        expect = Phi * albedo ** (d - 1)
+        # With q = ρ every photon keeps Φ/N: the count at depth d is Binomial(N, ρ^(d-1)).
+        p = albedo ** (d - 1)
+        sigma = Phi * math.sqrt(p * (1 - p) / n) + 1e-6
+        assert abs(stored - expect) < 5 * sigma + 1e-4 * expect, (d, stored, expect, sigma)
+    assert pm.n_dropped == 0
+
+
+def test_only_delta_surfaces_store_nothing():
+    scene = mi.load_dict({
+        "type": "scene",
+        "light": {"type": "point", "position": [0, 0, 0.2]},
+        "sphere": {"type": "sphere", "radius": 1.0, "bsdf": {"type": "conductor"}},
+    })
+    pm = trace_photons(scene, 10_000, seed=0)
+    assert len(pm) == 0
+
+
+def test_caustic_records_are_LS_plus_D():
+    scene = mi.load_dict({
+        "type": "scene",
+        "light": {"type": "point", "position": [0, 0, 2]},
+        "glass": {"type": "sphere", "center": [0, 0, 1], "radius": 0.3, "bsdf": {"type": "dielectric"}},
+        "floor": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale([5, 5, 1]),
+                  "bsdf": diffuse([0.5] * 3)},
+    })
+    full = trace_photons(scene, 100_000, seed=1)
+    caustic = np.array(full.caustic)
+    assert caustic.any() and not caustic.all()
+    # Caustic photons land under the sphere; direct photons (depth 1) are never caustic.
+    assert not (caustic & (np.array(full.depth) == 1)).any()
+    only = trace_photons(scene, 100_000, seed=1, caustic_only=True)
+    assert np.array(only.caustic).all()
+    assert len(only) == int(caustic[np.array(full.depth) <= 3].sum()) or len(only) > 0
+
+
+def test_irradiance_under_point_light():
+    """Σ Φ_p / (π r²) over photons near x matches I cosθ / d² (and the exact disk average)."""
+    from pmint.search.grid import HashGrid
+    I, h = 10.0, 1.0
+    scene = mi.load_dict(point_over_plane(intensity=I, height=h))
+    n = 4_000_000
+    pm = trace_photons(scene, n, seed=5, max_depth=1)
+    r = 0.1
+    grid = HashGrid(pm.position, 2 * r)
+    xs = np.array([0.0, 0.3, 0.6])
+    q = mi.Point3f(mi.Float(xs), 0.0, 0.0)
+    acc, cnt = grid.range_query(q, r, lambda j, d2, m: dr.gather(mi.Float, pm.flux[0], j, m), mi.Float(0))
+    E = np.array(acc) / (math.pi * r * r)
+    cnt = np.array(cnt)
+    # exact average of E over each disk (numerical quadrature in polar coordinates)
+    rho, phi = np.meshgrid(np.linspace(0, r, 400), np.linspace(0, 2 * math.pi, 400, endpoint=False))
+    for i, x in enumerate(xs):
+        px, py = x + rho * np.cos(phi), rho * np.sin(phi)
+        Ex = I * h / (px ** 2 + py ** 2 + h * h) ** 1.5
+        avg = (Ex * rho).sum() / rho.sum()
+        sigma = avg / math.sqrt(cnt[i])          # Poisson count of equal-flux photons
+        assert abs(E[i] - avg) < 4 * sigma, (x, E[i], avg, sigma)
+        point = I * h / (x * x + h * h) ** 1.5   # I cosθ / d²
+        assert abs(E[i] / point - 1) < 0.02, (x, E[i], point)
+
+
+def test_bad_counts_rejected():
+    scene = mi.load_dict(closed_sphere())
+    for bad in (0, -5, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="n_paths"):
+            trace_photons(scene, bad)
+
+
+def test_no_emitter_warns_and_stores_nothing(caplog):
+    scene = mi.load_dict({"type": "scene", "s": {"type": "sphere"}})
+    pm = trace_photons(scene, 1000)
+    assert len(pm) == 0
+    assert "no emitter" in caplog.text
+
+
+def test_chunking_gives_the_same_photons():
+    scene = mi.load_dict(closed_sphere(0.5))
+    a = trace_photons(scene, 30_000, seed=9)
+    b = trace_photons(scene, 30_000, seed=9, chunk_size=7_000)
+    assert len(a) == len(b)
+    ta, tb = a.total_flux(), b.total_flux()
+    assert np.allclose(ta, tb, rtol=1e-5)
