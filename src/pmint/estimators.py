@@ -73,15 +73,44 @@ def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
 
 
 def knn_radiance(photons, grid, si, bsdf, k: int, r_max: float, min_photons: int,
-                 kernel: str = "box", active=True):
+                 kernel: str = "box", active=True, r_guess: float | None = None):
     """The seed's RadianceEstimate: k nearest photons within r_max, zero below ``min_photons``.
 
-    k = 0 means a fixed-radius estimate at r_max.
+    k = 0 means a fixed-radius estimate at r_max. ``r_guess`` (< r_max) is a radius
+    expected to hold k photons: lanes that find k within it are done at a fraction of
+    the cost (a k-NN pass visits every photon within its search radius), the others
+    search again up to r_max. The result is the same exact k-NN either way.
     """
+    found = mi.Bool(False)
     if k > 0:
-        r, _ = grid.knn(si.p, k, r_max, active)
-        r = dr.select(r > 0, r, r_max)
+        r, found = knn_radius(grid, si.p, k, r_max, active, r_guess)
     else:
         r = mi.Float(r_max)
     L, count = photon_radiance(photons, grid, si, bsdf, r, kernel, active)
+    if kernel == "box":
+        # r_k passes through the k-th photon, so k photons over π r_k² overestimate the
+        # density by k/(k-1) (exactly so for a Poisson process); (k-1)/(π r_k²) does not.
+        c = mi.Float(count)
+        L = dr.select(found & (c > 1), L * (c - 1) / dr.maximum(c, 1.0), L)
     return dr.select(count >= min_photons, L, 0.0), count
+
+
+def density_radius(n_photons: int, area: float, k: int, factor: float = 2.0) -> float | None:
+    """A radius that holds about ``factor² · k`` photons where the density is average."""
+    if n_photons <= 0 or area <= 0 or k <= 0:
+        return None
+    return factor * (k * area / (dr.pi * n_photons)) ** 0.5
+
+
+def knn_radius(grid, p, k: int, r_max: float, active=True, r_guess: float | None = None):
+    """(r, found): distance to the k-th nearest photon where k lie within r_max, else r_max."""
+    if r_guess is None or not (0 < r_guess < r_max):
+        r, n = grid.knn(p, k, r_max, active)
+        return r, n >= k
+    r, n = grid.knn(p, k, r_guess, active)
+    again = dr.compress(mi.Bool(active) & (n < k))
+    if dr.width(again):
+        r2, n2 = grid.knn(dr.gather(mi.Point3f, p, again), k, r_max)
+        dr.scatter(r, r2, again)
+        dr.scatter(n, n2, again)
+    return r, n >= k

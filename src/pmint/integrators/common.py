@@ -23,8 +23,9 @@ class RNG:
     """PCG32 streams for a batch, with the next_1d/next_2d interface of mi.Sampler."""
 
     def __init__(self, n: int, seed: int):
-        self.pcg = mi.PCG32(n, initstate=mi.UInt64(seed_hash(seed, 1) << 16 | 0x9B),
-                            initseq=mi.UInt64(seed_hash(seed, 2)))
+        # Opaque seeds: a literal would give every pass its own kernel (recompiled each time).
+        self.pcg = mi.PCG32(n, initstate=dr.opaque(mi.UInt64, seed_hash(seed, 1) << 16 | 0x9B),
+                            initseq=dr.opaque(mi.UInt64, seed_hash(seed, 2)))
 
     def next_1d(self, active=True):
         return self.pcg.next_float32()
@@ -44,13 +45,17 @@ class Film:
         if self.film.sample_border():
             raise ValueError("pmint: films with sample_border=true are not supported")
 
-    def camera_rays(self, seed: int, pass_index: int):
-        """Rays for one sample per pixel; returns (sampler, ray, weight, pixel position)."""
+    def camera_rays(self, seed: int, pass_index: int, spp: int = 1):
+        """``spp`` rays per pixel; returns (sampler, ray, weight, pixel position).
+
+        Pass ``pass_index`` seeds the sampler, so passes are independent and
+        reproducible whatever the number of passes a render is split into.
+        """
         sampler = self.sensor.sampler().clone()
-        sampler.set_sample_count(1)
-        sampler.set_samples_per_wavefront(1)
-        sampler.seed(seed_hash(seed, pass_index, 0xCA3E), self.n_pixels)
-        ray, weight, pos = _sample_rays(self.sensor, sampler)
+        sampler.set_sample_count(spp)
+        sampler.set_samples_per_wavefront(spp)
+        sampler.seed(seed_hash(seed, pass_index, 0xCA3E), self.n_pixels * spp)
+        ray, weight, pos = _sample_rays(self.sensor, sampler, spp)
         return sampler, ray, weight, pos
 
     def new_block(self):
@@ -77,11 +82,11 @@ def _to_rgb(value):
     return value
 
 
-def _sample_rays(sensor: mi.Sensor, sampler: mi.Sampler):
-    """Primary rays, one per pixel (as Mitsuba's ADIntegrator.sample_rays with spp = 1)."""
+def _sample_rays(sensor: mi.Sensor, sampler: mi.Sampler, spp: int = 1):
+    """Primary rays, ``spp`` per pixel (as Mitsuba's ADIntegrator.sample_rays)."""
     film = sensor.film()
     w, h = (int(c) for c in film.crop_size())
-    idx = dr.arange(mi.UInt32, w * h)
+    idx = dr.arange(mi.UInt32, w * h * spp) // spp
     pix = mi.Vector2f(mi.Vector2u(idx % w, idx // w))
     pos_f = pix + sampler.next_2d()
     adjusted = pos_f / mi.ScalarVector2f(w, h)

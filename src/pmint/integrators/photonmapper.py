@@ -18,7 +18,7 @@ import logging
 import drjit as dr
 import mitsuba as mi
 
-from ..estimators import KERNELS, delta_context, knn_radiance, smooth_context
+from ..estimators import KERNELS, delta_context, density_radius, knn_radiance, smooth_context
 from ..params import Params
 from ..scene_info import scene_features
 from ..search.grid import HashGrid
@@ -26,6 +26,9 @@ from ..tracing.photons import trace_photons
 from .common import RNG, Film, begin_render, mis_power, seed_hash
 
 log = logging.getLogger("pmint")
+
+#: Lanes per batch of shading work (vertices x samples); bounds memory, keeps cores busy.
+MAX_LANES = 1 << 20
 
 
 class PhotonMapper(mi.SamplingIntegrator):
@@ -163,7 +166,14 @@ class PhotonMapper(mi.SamplingIntegrator):
                                rr_depth=self.rr_depth, caustic_only=caustic_only)
             r = maps["radius_" + name.split("_")[0]]
             maps[name] = pm
-            maps[name + "_grid"] = HashGrid(pm.position, 2.0 * r) if len(pm) else None
+            k = self.lookup_size if name == "global_map" else self.caustic_lookup_size
+            # A k-NN pass visits every photon in the cells its search radius touches: cells
+            # of about the typical k-NN radius (at the scene's mean photon density) measured
+            # ~3x faster than cells of 2 r_max, and the first search stops at 1.5x that radius.
+            r_typ = density_radius(len(pm), feat.smooth_area, k, factor=1.0) if k else None
+            cell = 2.0 * r if r_typ is None else min(2.0 * r, 2.0 * r_typ)
+            maps[name + "_grid"] = HashGrid(pm.position, cell) if len(pm) else None
+            maps[name + "_guess"] = None if r_typ is None else 1.5 * r_typ
             if len(pm) == 0:
                 left_out[name] = "photon tracing stored no photon (nothing reached a non-delta surface)"
                 maps[name] = None
@@ -190,16 +200,17 @@ class PhotonMapper(mi.SamplingIntegrator):
             maps = self.build_maps(scene, seed)
             film = Film(sensor)
             block = film.new_block()
-            for s in range(spp):
-                L, pos = self.camera_pass(scene, film, maps, seed, s)
+            per_pass = max(1, min(spp, MAX_LANES // (4 * film.n_pixels)))
+            for first in range(0, spp, per_pass):
+                L, pos = self.camera_pass(scene, film, maps, seed, first, min(per_pass, spp - first))
                 film.put(block, pos, L)
                 dr.eval(block.tensor())
             return film.develop(block)
 
-    def camera_pass(self, scene, film, maps, seed, index):
-        """One camera sample per pixel: walk delta chains, shade every non-delta vertex."""
-        sampler, ray, beta, pos = film.camera_rays(seed, index)
-        n = film.n_pixels
+    def camera_pass(self, scene, film, maps, seed, index, count):
+        """``count`` camera samples per pixel: walk delta chains, shade non-delta vertices."""
+        sampler, ray, beta, pos = film.camera_rays(seed, index, count)
+        n = dr.width(pos)
         L = dr.zeros(mi.Spectrum, n)
         active = dr.full(mi.Bool, True, n)
         ctx_delta = delta_context()
@@ -239,8 +250,12 @@ class PhotonMapper(mi.SamplingIntegrator):
         if pm is None:
             return mi.Spectrum(0.0)
         k = self.lookup_size if which == "global" else self.caustic_lookup_size
+        # Materialise the inputs: otherwise each call site fuses its own ray tracing into
+        # the query kernels and compiles a new kernel (seconds each for BSDF-rich scenes).
+        dr.eval(si, active)
         L, _ = knn_radiance(pm, maps[which + "_map_grid"], si, si.bsdf(), k,
-                            maps["radius_" + which], self.min_photons, self.kernel, active)
+                            maps["radius_" + which], self.min_photons, self.kernel, active,
+                            r_guess=maps[which + "_map_guess"])
         return L
 
     def shade(self, scene, maps, si, seed):
@@ -248,32 +263,59 @@ class PhotonMapper(mi.SamplingIntegrator):
         n = dr.width(si.p)
         if not self.final_gather:
             return self.estimate(maps, "global", si)
-        bsdf = si.bsdf()
-        ctx = smooth_context()
-        rng = RNG(n, seed)
-        Nd, Ng = self.direct_samples, self.glossy_samples
         out = dr.zeros(mi.Spectrum, n)
-        # ---------------- direct illumination: emitter sampling ----------------
-        for _ in range(Nd):
-            ds, em_w = scene.sample_emitter_direction(si, rng.next_2d(), True)
-            wo = si.to_local(ds.d)
-            f, pdf_b = bsdf.eval_pdf(ctx, si, wo, ds.pdf > 0)
-            mis = dr.select(ds.delta, 1.0, mis_power(Nd, ds.pdf, Ng, pdf_b))
-            out += dr.select(ds.pdf > 0, f * em_w * mis, 0.0) / Nd
-        # ---------------- caustics from the caustic map ----------------
-        out += self.estimate(maps, "caustic", si)
-        # ---------------- final gathering (and BSDF-sampled direct light) ----------------
-        for _ in range(Ng):
-            bs, w = bsdf.sample(ctx, si, rng.next_1d(), rng.next_2d())
-            ok = (bs.pdf > 0) & (dr.max(w, axis=0) > 0)
-            ray = si.spawn_ray(si.to_world(bs.wo))
-            si_y = scene.ray_intersect(ray, ok)
-            ds = mi.DirectionSample3f(scene, si_y, si)
-            pdf_e = scene.pdf_emitter_direction(si, ds, ok)
-            mis = mis_power(Ng, bs.pdf, Nd, pdf_e)
-            Le = si_y.emitter(scene).eval(si_y, ok)
-            out += dr.select(ok, w * Le * mis, 0.0) / Ng
-            out += w * self.gather(scene, maps, si_y, ray, ok & si_y.is_valid(), rng) / Ng
+        # Samples of a vertex run as lanes of one batch (small batches leave cores idle),
+        # in chunks of at most MAX_LANES lanes.
+        per = max(self.direct_samples, self.glossy_samples, 1)
+        step = max(1, MAX_LANES // per)
+        for c0 in range(0, n, step):
+            c = dr.arange(mi.UInt32, c0, min(n, c0 + step))
+            si_c = dr.gather(mi.SurfaceInteraction3f, si, c)
+            L = self.direct(scene, si_c, seed_hash(seed, c0, 1))
+            L += self.estimate(maps, "caustic", si_c)
+            L += self.final_gathering(scene, maps, si_c, seed_hash(seed, c0, 2))
+            dr.scatter(out, L, c)
+        return out
+
+    def direct(self, scene, si, seed):
+        """Direct illumination by emitter sampling, MIS-weighted against BSDF sampling."""
+        Nd, Ng = self.direct_samples, self.glossy_samples
+        n = dr.width(si.p)
+        if Nd == 0:
+            return dr.zeros(mi.Spectrum, n)
+        owner = dr.arange(mi.UInt32, n * Nd) // Nd
+        si = dr.gather(mi.SurfaceInteraction3f, si, owner)
+        bsdf = si.bsdf()
+        rng = RNG(n * Nd, seed)
+        ds, em_w = scene.sample_emitter_direction(si, rng.next_2d(), True)
+        wo = si.to_local(ds.d)
+        f, pdf_b = bsdf.eval_pdf(smooth_context(), si, wo, ds.pdf > 0)
+        mis = dr.select(ds.delta, 1.0, mis_power(Nd, ds.pdf, Ng, pdf_b))
+        L = dr.select(ds.pdf > 0, f * em_w * mis, 0.0)
+        out = dr.zeros(mi.Spectrum, n)
+        dr.scatter_add(out, L / Nd, owner)
+        return out
+
+    def final_gathering(self, scene, maps, si, seed):
+        """BSDF-sampled rays: emitter hits are direct light (MIS), other hits the global map."""
+        Nd, Ng = self.direct_samples, self.glossy_samples
+        n = dr.width(si.p)
+        if Ng == 0:
+            return dr.zeros(mi.Spectrum, n)
+        owner = dr.arange(mi.UInt32, n * Ng) // Ng
+        si = dr.gather(mi.SurfaceInteraction3f, si, owner)
+        rng = RNG(n * Ng, seed)
+        bs, w = si.bsdf().sample(smooth_context(), si, rng.next_1d(), rng.next_2d())
+        ok = (bs.pdf > 0) & (dr.max(w, axis=0) > 0)
+        ray = si.spawn_ray(si.to_world(bs.wo))
+        si_y = scene.ray_intersect(ray, ok)
+        ds = mi.DirectionSample3f(scene, si_y, si)
+        pdf_e = scene.pdf_emitter_direction(si, ds, ok)
+        mis = mis_power(Ng, bs.pdf, Nd, pdf_e)
+        L = dr.select(ok, w * si_y.emitter(scene).eval(si_y, ok) * mis, 0.0)
+        L += w * self.gather(scene, maps, si_y, ray, ok & si_y.is_valid(), rng)
+        out = dr.zeros(mi.Spectrum, n)
+        dr.scatter_add(out, L / Ng, owner)
         return out
 
     def gather(self, scene, maps, si, ray, active, rng):

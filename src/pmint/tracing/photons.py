@@ -155,7 +155,8 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
     # One PCG32 stream per global path index (the constructor adds arange(n) to both).
     init = (int(seed) * 0x9E3779B97F4A7C15 + 0x853C49E6748FEA9B) % (1 << 64)
     # PCG32(n, ...) adds arange(n) to both arguments: offset them so stream = global index.
-    rng = mi.PCG32(n, initstate=mi.UInt64((init + offset) % (1 << 64)), initseq=mi.UInt64(offset))
+    rng = mi.PCG32(n, initstate=dr.opaque(mi.UInt64, (init + offset) % (1 << 64)),
+                   initseq=dr.opaque(mi.UInt64, offset))
     ray, flux, _ = sample_emission(scene, powers, n_total, rng)
     path = dr.arange(mi.UInt32, n)     # local path id (to count capped paths once)
     depth = dr.full(mi.UInt32, 1, n)   # segments travelled when the ray hits

@@ -1,0 +1,150 @@
+"""photonmapper against analytic answers and Mitsuba references (issue: photonmapper)."""
+import math
+
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from conftest import point_over_plane
+from pmint.metrics import load_reference
+from render_utils import cornell_regions, load_scene, primary_hits, render
+
+
+def analytic_point_plane(scene, I, h, albedo, blur=0.0):
+    """Pixel footprint average of L = ρ/π · I cosθ / d² on the plane z = 0.
+
+    blur > 0 averages E over a disk of that radius first: the expectation of a
+    fixed-radius density estimate, so what remains is noise alone.
+    """
+    p, _, valid = primary_hits(scene, sub=6)
+    x, y = p[..., 0][..., None], p[..., 1][..., None]
+    if blur > 0:
+        rho, phi = np.meshgrid(np.linspace(0, blur, 24), np.linspace(0, 2 * math.pi, 24, endpoint=False))
+        wq = (rho / rho.sum()).ravel()
+        x = x + (rho * np.cos(phi)).ravel()
+        y = y + (rho * np.sin(phi)).ravel()
+    else:
+        wq = np.ones(1)
+    E = (I * h / (x * x + y * y + h * h) ** 1.5 * wq).sum(axis=-1)
+    L = np.where(valid, albedo / math.pi * E, 0)
+    return L.mean(axis=(2, 3)), L.std(axis=(2, 3))
+
+
+@pytest.mark.parametrize("final_gather", [False, True])
+def test_point_light_over_plane(final_gather):
+    I, h, rho = 10.0, 1.0, 0.5
+    scene = mi.load_dict(point_over_plane(I, h, rho))
+    integ = {"type": "photonmapper", "final_gather": final_gather, "global_photons": 2_000_000,
+             "lookup_size": 0, "global_lookup_radius": 0.002, "min_photons": 0,
+             "direct_samples": 4, "glossy_samples": 1}
+    spp = 16
+    img = render(scene, integ, spp=spp)[..., 0]
+    if final_gather:
+        # Direct light by emitter sampling of a point light is exact and the plane has no
+        # indirect light: what is left is the noise of the random sample positions in each
+        # pixel, std(L over the footprint) / sqrt(spp).
+        ref, spread = analytic_point_plane(scene, I, h, rho)
+        z = (img - ref) / (spread / math.sqrt(spp) + 1e-4 * ref)
+        assert np.abs(z).max() < 4.5, z
+        return
+    # Fixed radius r = 0.002·R_scene: compare with the disk-averaged expectation, so only
+    # photon noise is left. Photons carry Φ/N = 4πI/N, so a disk holds E·πr²·N/(4πI)
+    # photons on average and the relative noise of a pixel is 1/sqrt(that).
+    r = 0.002 * scene.bbox().bounding_sphere().radius
+    ref, _ = analytic_point_plane(scene, I, h, rho, blur=r)
+    count = ref * math.pi / rho * math.pi * r * r * 2_000_000 / (4 * math.pi * I)
+    z = (img / ref - 1) * np.sqrt(count)
+    assert np.abs(z).max() < 4.5, z            # 256 pixels: 4.5σ is a 0.2 % false alarm
+    # Against the point value I cosθ/d² the blur bias adds < 1 % at the centre.
+    point, _ = analytic_point_plane(scene, I, h, rho)
+    assert abs(img[6:10, 6:10].mean() / point[6:10, 6:10].mean() - 1) < 0.02
+
+
+def test_diffuse_cornell_box_regions_match_path():
+    """Wall, floor and ceiling means within 3 % of the path reference.
+
+    Measured at these settings (64², 200 K global photons, k = 120): region errors of
+    0.3-1.6 %, mostly density-estimation bias at the box's edges (the test below shows it
+    shrinks with more photons); the MC noise of a region mean is < 0.3 % (it holds
+    ~300 pixels of 4 spp × 16 gather rays).
+    """
+    scene = load_scene("cornell-box", res=64)
+    ref, var, _ = load_reference("cornell-box")
+    integ = {"type": "photonmapper", "global_photons": 200_000, "direct_samples": 4,
+             "glossy_samples": 16}
+    img = render(scene, integ, spp=4)
+    assert np.isfinite(img).all()
+    for name, mask in cornell_regions(scene).items():
+        assert mask.sum() > 30, name
+        m, r = img[mask].mean(axis=0), ref[mask].mean(axis=0)
+        err = np.abs(m / r - 1).max()
+        assert err < 0.03, (name, m, r)
+
+
+def test_density_bias_shrinks_with_more_photons():
+    """Global map shown directly: region errors fall when photons grow 16x (k fixed)."""
+    scene = load_scene("cornell-box", res=32)
+    ref, _, _ = load_reference("cornell-box")
+    ref = ref.reshape(32, 2, 32, 2, 3).mean(axis=(1, 3))
+    regions = cornell_regions(scene)
+    errs = []
+    for n in (25_000, 400_000):
+        integ = {"type": "photonmapper", "final_gather": False, "global_photons": n,
+                 "lookup_size": 60}
+        img = render(scene, integ, spp=4)
+        errs.append(np.mean([np.abs(img[m].mean(axis=0) / ref[m].mean(axis=0) - 1).mean()
+                             for m in regions.values()]))
+    assert errs[1] < 0.6 * errs[0], errs
+
+
+def test_no_caustic_map_without_specular_surfaces():
+    scene = load_scene("cornell-box", res=8)
+    integ = mi.load_dict({"type": "photonmapper", "global_photons": 10_000,
+                          "glossy_samples": 1, "direct_samples": 1})
+    mi.render(scene, integrator=integ, spp=1)
+    assert integ.stats["caustic_photons_stored"] == 0
+    assert integ.stats["caustic_paths"] == 0
+    assert "no delta BSDF" in integ.stats["left_out"]["caustic_map"]
+    assert integ.stats["global_photons_stored"] > 0
+
+
+def test_only_specular_scene_builds_no_map():
+    scene = mi.load_dict({
+        "type": "scene",
+        "light": {"type": "point", "position": [0, 0, 0.2]},
+        "s": {"type": "sphere", "radius": 1.0, "bsdf": {"type": "conductor"}},
+        "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 4, "height": 4}},
+    })
+    integ = mi.load_dict({"type": "photonmapper", "global_photons": 1000})
+    img = np.array(mi.render(scene, integrator=integ, spp=1))
+    assert np.isfinite(img).all()
+    assert integ.stats["global_photons_stored"] == 0
+    assert "non-delta" in integ.stats["left_out"]["global_map"]
+
+
+def test_caustic_under_glass_sphere_matches_reference():
+    """The caustic of the glass/chrome box agrees with the reference (light-traced by
+    Mitsuba's ptracer where ptracer sees it, path elsewhere: see its sidecar).
+
+    Measured: the caustic pixels (19 floor pixels brighter than 1.5x the floor median)
+    come out 3-4 % darker, the blur of a sharp caustic by a k-NN estimate (caustic
+    lookups of ~0.02 units against a caustic a few pixels wide); the rest of the floor
+    within 0.5 %.
+    """
+    scene = load_scene("cornell-box-spheres", res=64)
+    ref, var, info = load_reference("cornell-box-spheres")
+    integ = {"type": "photonmapper", "global_photons": 200_000, "caustic_photons": 400_000,
+             "direct_samples": 4, "glossy_samples": 16}
+    img = render(scene, integ, spp=4)
+    assert np.isfinite(img).all()
+    p, n, valid = primary_hits(scene)
+    # Floor pixels under the glass sphere where the caustic is brighter than its surroundings.
+    floor = ((n[..., 1] > 0.99) & (np.abs(p[..., 1] + 1) < 2e-2) & valid).all(axis=(2, 3))
+    lum = ref.mean(axis=2)
+    caustic = floor & (lum > 1.5 * np.median(lum[floor]))
+    assert caustic.sum() >= 10, "no caustic found in the reference"
+    m, r = img[caustic].mean(), ref[caustic].mean()
+    assert abs(m / r - 1) < 0.08, (m, r, caustic.sum())
+    # The rest of the floor (diffuse light) agrees too.
+    rest = floor & ~(lum > 1.2 * np.median(lum[floor]))
+    assert abs(img[rest].mean() / ref[rest].mean() - 1) < 0.03
