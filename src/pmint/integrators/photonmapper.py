@@ -231,6 +231,7 @@ class PhotonMapper(mi.SamplingIntegrator):
                 b_v = dr.gather(mi.Spectrum, beta, idx)
                 Lv = self.shade(scene, maps, si_v, seed_hash(seed, index, depth))
                 dr.scatter_add(L, b_v * Lv, idx)
+                dr.eval(L)
             # ---------------- f_r,S part: recursion through delta lobes ----------------
             if depth == self.max_specular_depth:
                 break
@@ -275,6 +276,7 @@ class PhotonMapper(mi.SamplingIntegrator):
             L += self.estimate(maps, "caustic", si_c)
             L += self.final_gathering(scene, maps, si_c, seed_hash(seed, c0, 2))
             dr.scatter(out, L, c)
+            dr.eval(out)  # a scatter target must not stay dirty into the next chunk's loops
         return out
 
     def direct(self, scene, si, seed):
@@ -294,6 +296,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         L = dr.select(ds.pdf > 0, f * em_w * mis, 0.0)
         out = dr.zeros(mi.Spectrum, n)
         dr.scatter_add(out, L / Nd, owner)
+        dr.eval(out)
         return out
 
     def final_gathering(self, scene, maps, si, seed):
@@ -316,6 +319,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         L += w * self.gather(scene, maps, si_y, ray, ok & si_y.is_valid(), rng)
         out = dr.zeros(mi.Spectrum, n)
         dr.scatter_add(out, L / Ng, owner)
+        dr.eval(out)
         return out
 
     def gather(self, scene, maps, si, ray, active, rng):

@@ -52,6 +52,7 @@ class PhotonMap:
     n_paths: int            # N in Φ_total / N: photon paths emitted for this map
     n_dropped: int = 0      # records dropped because their flux was not finite
     n_capped: int = 0       # paths cut by SAFETY_MAX_DEPTH
+    n_rays: int = 0         # rays traced (one per path segment, for speed reports)
     emitted_flux: list = field(default_factory=list)  # Φ_total per channel
 
     def __len__(self) -> int:
@@ -113,11 +114,12 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
     channels = dr.size_v(mi.Spectrum)
     budget = memory_budget if memory_budget is not None else _default_budget()
 
-    parts, n_dropped, n_capped, stored = [], 0, 0, 0
+    parts, n_dropped, n_capped, stored, n_rays = [], 0, 0, 0, 0
     for offset in range(0, n_paths, chunk_size):
         n = min(chunk_size, n_paths - offset)
-        out, dropped, capped = _trace_chunk(scene, powers, n_paths, offset, n, seed, cap,
-                                            rr_depth, caustic_only)
+        out, dropped, capped, rays = _trace_chunk(scene, powers, n_paths, offset, n, seed, cap,
+                                                  rr_depth, caustic_only)
+        n_rays += rays
         parts += out
         n_dropped += dropped
         n_capped += capped
@@ -138,7 +140,7 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
         cols = list(zip(*parts))
         pm = PhotonMap(*(concat(list(c)) for c in cols), n_paths=n_paths,
                        emitted_flux=emitted)
-    pm.n_dropped, pm.n_capped = n_dropped, n_capped
+    pm.n_dropped, pm.n_capped, pm.n_rays = n_dropped, n_capped, n_rays
     return pm
 
 
@@ -158,27 +160,27 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
     rng = mi.PCG32(n, initstate=dr.opaque(mi.UInt64, (init + offset) % (1 << 64)),
                    initseq=dr.opaque(mi.UInt64, offset))
     ray, flux, _ = sample_emission(scene, powers, n_total, rng)
-    path = dr.arange(mi.UInt32, n)     # local path id (to count capped paths once)
-    depth = dr.full(mi.UInt32, 1, n)   # segments travelled when the ray hits
+    depth = dr.full(mi.UInt32, 1, n)       # segments travelled when the ray hits
     specular = dr.full(mi.Bool, True, n)   # only delta (or null) scattering so far
     bent = dr.full(mi.Bool, False, n)      # at least one delta reflection/refraction
     alive = dr.max(flux, axis=0) > 0
     ctx = mi.BSDFContext(mi.TransportMode.Importance)
-    out, dropped, capped = [], 0, 0
-    dr.eval(ray, flux, rng.state, depth, specular, bent, alive, path)
+    out, dropped, capped, rays = [], 0, 0, 0
+    dr.eval(ray, flux, rng.state, depth, specular, bent, alive)
 
     while True:
         # ----------------------- compact the wavefront -----------------------
         idx = dr.compress(alive)
         if dr.width(idx) == 0:
             break
+        rays += dr.width(idx)
         g = lambda x: dr.gather(type(x), x, idx)
-        ray, flux, depth, specular, bent, path = g(ray), g(flux), g(depth), g(specular), g(bent), g(path)
+        ray, flux, depth, specular, bent = g(ray), g(flux), g(depth), g(specular), g(bent)
         rng_state, rng_inc = g(rng.state), g(rng.inc)
         rng = mi.PCG32(rng)
         rng.state, rng.inc = rng_state, rng_inc
 
-        # ----------------------- intersect and store -----------------------
+        # ----------------------- intersect: what to store -----------------------
         si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=False)
         hit = si.is_valid()
         bsdf = si.bsdf(ray)
@@ -189,40 +191,39 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
         if caustic_only:
             store &= caustic
         keep = store & finite
-        n_bad = dr.count(store & ~finite)
-        sidx = dr.compress(keep)
-        wi = -ray.d
-        rec = [dr.gather(mi.Point3f, si.p, sidx), dr.gather(mi.Vector3f, wi, sidx),
-               dr.gather(mi.Spectrum, flux, sidx), dr.gather(mi.UInt32, depth, sidx),
-               dr.gather(mi.Bool, caustic, sidx)]
-        dr.eval(*rec)
-        dropped += int(n_bad[0]) if dr.width(n_bad) else 0
-        if dr.width(sidx) > 0:
-            out.append(rec)
+        bad = store & ~finite
+        rec = [si.p, -ray.d, flux, depth, caustic]
 
         # ----------------------- scatter (importance transport) -----------------------
         go = hit & finite
         if caustic_only:
-            go &= ~smooth
+            go &= ~smooth   # nothing after a non-delta vertex can be a caustic photon
         bs, bsdf_w = bsdf.sample(ctx, si, rng.next_float32(),
                                  mi.Point2f(rng.next_float32(), rng.next_float32()), go)
         flux_new = flux * bsdf_w
         go &= (bs.pdf > 0) & (dr.max(flux_new, axis=0) > 0)
         # Russian roulette (seed: q = min(1, max Φ_tentative / max Φ)).
         q = dr.minimum(1.0, dr.max(flux_new, axis=0) / dr.maximum(dr.max(flux, axis=0), 1e-30))
-        rr = depth >= rr_depth
-        q = dr.select(rr, q, 1.0)
+        q = dr.select(depth >= rr_depth, q, 1.0)
         go &= rng.next_float32() < q
-        flux = dr.select(go, flux_new / dr.maximum(q, 1e-30), 0.0)
-        specular &= mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
-        bent |= (mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaReflection)
-                 | mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaTransmission))
-        ray = si.spawn_ray(si.to_world(bs.wo))
+        n_flux = dr.select(go, flux_new / dr.maximum(q, 1e-30), 0.0)
+        n_specular = specular & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+        n_bent = bent | mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaReflection) \
+            | mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaTransmission)
+        n_ray = si.spawn_ray(si.to_world(bs.wo))
         at_cap = go & (depth >= cap)
-        n_cap = dr.count(at_cap)
         alive = go & (depth < cap)
-        depth = depth + 1
-        dr.eval(ray, flux, rng.state, depth, specular, bent, alive, n_cap)
-        capped += int(n_cap[0]) if dr.width(n_cap) else 0
-        # capped only counts as a safety event when max_depth is unbounded
-    return out, dropped, (capped if cap == SAFETY_MAX_DEPTH else 0)
+        # One kernel per bounce: intersection, BSDF sampling and the records to store.
+        dr.eval(keep, bad, at_cap, alive, n_ray, n_flux, rng.state, n_specular, n_bent, *rec)
+
+        sidx = dr.compress(keep)
+        if dr.width(sidx) > 0:
+            rec = [dr.gather(type(x), x, sidx) for x in rec]
+            dr.eval(*rec)
+            out.append(rec)
+        n_bad, n_cap = dr.count(bad), dr.count(at_cap)
+        dr.eval(n_bad, n_cap)
+        dropped += int(n_bad[0])
+        capped += int(n_cap[0])
+        ray, flux, specular, bent, depth = n_ray, n_flux, n_specular, n_bent, depth + 1
+    return out, dropped, (capped if cap == SAFETY_MAX_DEPTH else 0), rays

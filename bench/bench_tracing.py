@@ -1,0 +1,74 @@
+"""Photon tracing speed against Mitsuba's own ray casting, in the same process.
+
+Prints photon paths/s and rays/s of pmint's tracer, the rate of
+``scene.ray_intersect`` (full SurfaceInteraction) and of
+``ray_intersect_preliminary`` on as many random rays, and the ratios. Target
+(developers' brief): photon tracing at >= half of Mitsuba's raw ray-casting rate.
+
+    .venv/bin/python bench/bench_tracing.py [--photons 2000000] [--scene cornell-box]
+"""
+import argparse
+import pathlib
+import time
+
+import pmint  # noqa: F401  (LLVM set-up before mitsuba)
+import drjit as dr
+import mitsuba as mi
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def clock(fn, repeat=3):
+    best = float("inf")
+    for _ in range(repeat):
+        dr.sync_thread()
+        t = time.perf_counter()
+        out = fn()
+        dr.eval(out)
+        dr.sync_thread()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def random_rays(scene, n, seed=1):
+    """Rays from random points inside the scene's bounding box in uniform directions."""
+    rng = mi.PCG32(n, initseq=mi.UInt64(seed))
+    bb = scene.bbox()
+    o = bb.min + (bb.max - bb.min) * mi.Vector3f(rng.next_float32(), rng.next_float32(), rng.next_float32()) * 0.98 \
+        + (bb.max - bb.min) * 0.01
+    d = mi.warp.square_to_uniform_sphere(mi.Point2f(rng.next_float32(), rng.next_float32()))
+    ray = mi.Ray3f(o, d)
+    dr.eval(ray)
+    return ray
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--photons", type=int, default=2_000_000)
+    ap.add_argument("--scene", default="cornell-box")
+    ap.add_argument("--variant", default="llvm_ad_rgb")
+    a = ap.parse_args()
+    mi.set_variant(a.variant)
+    from pmint.tracing.photons import trace_photons
+
+    scene = mi.load_file(str(ROOT / "scenes" / f"{a.scene}.xml"), res="16", integrator="path")
+    # Warm-up (kernel compilation is not what we measure).
+    trace_photons(scene, 10_000, seed=99)
+    t_trace, pm = clock(lambda: trace_photons(scene, a.photons, seed=1).position)
+    pm = trace_photons(scene, a.photons, seed=1)
+    n_rays = pm.n_rays
+    ray = random_rays(scene, n_rays)
+    scene.ray_intersect(random_rays(scene, 1000))
+    t_full, _ = clock(lambda: scene.ray_intersect(ray).p)
+    t_pre, _ = clock(lambda: scene.ray_intersect_preliminary(ray).t)
+    print(f"scene {a.scene}, variant {a.variant}, {dr.thread_count()} threads")
+    print(f"photon tracing : {a.photons / t_trace / 1e6:6.2f} M paths/s, {n_rays / t_trace / 1e6:6.2f} M rays/s "
+          f"({n_rays / a.photons:.2f} rays/path, {len(pm) / a.photons:.2f} records/path)")
+    print(f"ray_intersect  : {n_rays / t_full / 1e6:6.2f} M rays/s (full SurfaceInteraction)")
+    print(f"preliminary    : {n_rays / t_pre / 1e6:6.2f} M rays/s")
+    print(f"ratio tracing / ray_intersect      : {t_full / t_trace:.2f}  (target >= 0.5)")
+    print(f"ratio tracing / preliminary        : {t_pre / t_trace:.2f}")
+
+
+if __name__ == "__main__":
+    main()
