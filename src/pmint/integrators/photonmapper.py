@@ -78,6 +78,12 @@ class PhotonMapper(mi.SamplingIntegrator):
        - |bool|
        - When false, show the global map's estimate at the first non-delta vertex
          instead of gathering (fast preview; it shows why final gathering exists). (Default: true)
+     * - gather_lookup
+       - |string|
+       - Global-map lookups of final-gather rays: ``radius`` uses the fixed radius that
+         holds ``lookup_size`` photons at the scene's mean photon density (capped by the
+         lookup radius; one grid pass, several times faster), ``knn`` the exact k nearest
+         as everywhere else. (Default: radius)
      * - max_depth
        - |int|
        - Longest photon path in segments; -1 is unlimited (Russian roulette ends
@@ -126,6 +132,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         self.direct_samples = p.int("direct_samples", 16, 0)
         self.glossy_samples = p.int("glossy_samples", 32, 0)
         self.final_gather = p.bool("final_gather", True)
+        self.gather_lookup = p.choice("gather_lookup", "radius", ("radius", "knn"))
         self.max_depth = p.int("max_depth", -1, 1, allow_infinite=True)
         self.rr_depth = p.int("rr_depth", 1, 1)
         self.max_specular_depth = p.int("max_specular_depth", 8, 0)
@@ -167,11 +174,12 @@ class PhotonMapper(mi.SamplingIntegrator):
             r = maps["radius_" + name.split("_")[0]]
             maps[name] = pm
             k = self.lookup_size if name == "global_map" else self.caustic_lookup_size
-            # A k-NN pass visits every photon in the cells its search radius touches: cells
-            # of about the typical k-NN radius (at the scene's mean photon density) measured
-            # ~3x faster than cells of 2 r_max, and the first search stops at 1.5x that radius.
+            # A query visits every photon in the cells its radius touches: cells of the typical
+            # k-NN radius r_typ (at the scene's mean photon density) measured ~3x faster than
+            # cells of 2 r_max on the Cornell box (photons lie on surfaces, so small cells
+            # waste less), and the first k-NN search stops at 1.5 r_typ.
             r_typ = density_radius(len(pm), feat.smooth_area, k, factor=1.0) if k else None
-            cell = 2.0 * r if r_typ is None else min(2.0 * r, 2.0 * r_typ)
+            cell = 2.0 * r if r_typ is None else min(2.0 * r, r_typ)
             maps[name + "_grid"] = HashGrid(pm.position, cell) if len(pm) else None
             maps[name + "_guess"] = None if r_typ is None else 1.5 * r_typ
             if len(pm) == 0:
@@ -245,17 +253,26 @@ class PhotonMapper(mi.SamplingIntegrator):
                 break
         return L * 1.0, pos
 
-    def estimate(self, maps, which, si, active=True):
-        """Radiance estimate of map ``which`` ('global' or 'caustic') at si (f_r,D part)."""
+    def estimate(self, maps, which, si, active=True, gather=False):
+        """Radiance estimate of map ``which`` ('global' or 'caustic') at si (f_r,D part).
+
+        ``gather``: a final-gather lookup; with gather_lookup = 'radius' it uses the fixed
+        radius that holds lookup_size photons at the mean density (one grid pass instead
+        of a k-NN search; final gathering averages out the extra noise).
+        """
         pm = maps.get(which + "_map")
         if pm is None:
             return mi.Spectrum(0.0)
         k = self.lookup_size if which == "global" else self.caustic_lookup_size
+        r_max = maps["radius_" + which]
+        if gather and self.gather_lookup == "radius" and k > 0:
+            r_typ = maps[which + "_map_guess"]
+            r_max, k = (min(r_max, r_typ / 1.5) if r_typ else r_max), 0
         # Materialise the inputs: otherwise each call site fuses its own ray tracing into
         # the query kernels and compiles a new kernel (seconds each for BSDF-rich scenes).
         dr.eval(si, active)
         L, _ = knn_radiance(pm, maps[which + "_map_grid"], si, si.bsdf(), k,
-                            maps["radius_" + which], self.min_photons, self.kernel, active,
+                            r_max, self.min_photons, self.kernel, active,
                             r_guess=maps[which + "_map_guess"])
         return L
 
@@ -338,7 +355,7 @@ class PhotonMapper(mi.SamplingIntegrator):
             bsdf = si.bsdf(ray)
             flags = bsdf.flags()
             smooth = active & mi.has_flag(flags, mi.BSDFFlags.Smooth)
-            out += dr.select(smooth, beta * self.estimate(maps, "global", si, smooth), 0.0)
+            out += dr.select(smooth, beta * self.estimate(maps, "global", si, smooth, gather=True), 0.0)
             if depth == self.max_specular_depth:
                 break
             delta = active & mi.has_flag(flags, mi.BSDFFlags.Delta)

@@ -72,6 +72,13 @@ _HASH_PRIMES = (73856093, 19349663, 83492791)
 # Cell coordinates are converted to int32; keep a margin below 2^31 for the clamp at +1 cell.
 _MAX_CELLS_PER_AXIS = 2 ** 31 - 1024
 
+# Points taken per loop iteration before the cell step: the step (hash, two gathers) runs
+# every iteration on every SIMD lane, so amortising it measured 1.4x (2) and 1.8x (4)
+# faster. range_query calls the user's fn that many times per iteration, so it takes 2.
+_UNROLL = 4
+_UNROLL_FN = 2
+_UNROLL_KNN = 4
+
 #: Sub-brackets counted per k-NN pass (one register counter each).
 KNN_BINS = 16
 #: Smallest squared distances kept per lane and k-NN pass (two min/max ops each per point).
@@ -106,9 +113,8 @@ def _tree_map(f, tree):
 
 
 def _fresh_leaf(x):
-    # dr.while_loop in Dr.Jit 1.5 can silently give wrong results when two state slots are
-    # the same Python object (fixed upstream later, drjit PR #505); an `init` such as
-    # (z, z) would hit that, so every leaf gets its own object.
+    # Two loop-state slots that are one Python object (an `init` such as (z, z)) could give
+    # wrong results in dr.while_loop until drjit PRs #505/#510 (after 1.5); a copy is free.
     if not isinstance(x, dr.ArrayBase):
         raise TypeError(
             "range_query(): every leaf of `init` must be a Dr.Jit array (e.g. mi.Float(0), "
@@ -375,12 +381,13 @@ class HashGrid:
         return lo, hi, ok
 
     def _traverse(self, p: mi.Point3f, r: mi.Float, r2: mi.Float, state, step: Callable,
-                  active: mi.Bool, sorted_index: bool, label: str):
+                  active: mi.Bool, sorted_index: bool, label: str, unroll: int):
         """Run ``state = step(state, j, d2, mask)`` over the points within ``r2`` of ``p``.
 
-        One symbolic loop (module docstring). ``j`` is the original point index, or the
-        sorted position if ``sorted_index``; it is 0 on lanes without a point this iteration.
-        ``mask`` marks the lanes whose point is inside.
+        One symbolic loop (module docstring) whose iteration takes ``unroll`` points of the
+        current range before the cell step. ``j`` is the original point index, or the sorted
+        position if ``sorted_index``; it is 0 on lanes without a point. ``mask`` marks the
+        lanes whose point is inside.
         """
         lo, hi, ok = self._cell_box(p, r, active)
         h0 = self._hash(lo)
@@ -395,17 +402,18 @@ class HashGrid:
             return (j < end) | more_cells(cell)
 
         def body(cell, j, end, st):
-            # ---------------------- Point at the cursor ----------------------
-            has_pt = j < end
-            rec = dr.gather(mi.Vector4f, self._records, j, has_pt)
-            x = mi.Point3f(rec.x, rec.y, rec.z)
-            cj = self._cell_of(x)
-            own = (cj.x == cell.x) & (cj.y == cell.y) & (cj.z == cell.z)
-            d2 = dr.squared_norm(x - p)
-            mask = has_pt & own & (d2 <= r2)
-            idx = j if sorted_index else dr.reinterpret_array(mi.UInt32, rec.w)
-            st = step(st, dr.select(has_pt, idx, 0), d2, mask)
-            j = dr.select(has_pt, j + 1, j)
+            # ---------------------- Points at the cursor ----------------------
+            for _ in range(unroll):
+                has_pt = j < end
+                rec = dr.gather(mi.Vector4f, self._records, j, has_pt)
+                x = mi.Point3f(rec.x, rec.y, rec.z)
+                cj = self._cell_of(x)
+                own = (cj.x == cell.x) & (cj.y == cell.y) & (cj.z == cell.z)
+                d2 = dr.squared_norm(x - p)
+                mask = has_pt & own & (d2 <= r2)
+                idx = j if sorted_index else dr.reinterpret_array(mi.UInt32, rec.w)
+                st = step(st, dr.select(has_pt, idx, 0), d2, mask)
+                j = dr.select(has_pt, j + 1, j)
 
             # ---------------------- Range exhausted: next cell of the box ----------------------
             adv = (j >= end) & more_cells(cell)
@@ -473,7 +481,7 @@ class HashGrid:
             return acc, dr.select(mask, cnt + 1, cnt)
 
         return self._traverse(p, r, r * r, (init, dr.zeros(mi.UInt32, n_q)), step, act,
-                              sorted_index, "pmint.HashGrid.range_query")
+                              sorted_index, "pmint.HashGrid.range_query", _UNROLL_FN)
 
     def count(self, p: mi.Point3f, radius, active=None) -> mi.UInt32:
         """Number of stored points within ``radius`` of each query (as ``range_query``)."""
@@ -485,7 +493,7 @@ class HashGrid:
         act = self._query_mask(p, r, active)
         return self._traverse(p, r, r * r, dr.zeros(mi.UInt32, n_q),
                               lambda c, j, d2, mask: dr.select(mask, c + 1, c), act, True,
-                              "pmint.HashGrid.count")
+                              "pmint.HashGrid.count", _UNROLL)
 
     def knn(self, p: mi.Point3f, k: int, r_max, active=None) -> tuple[mi.Float, mi.UInt32]:
         """Radius of the ``k`` nearest stored points (Jensen's ``locate_photons``).
@@ -544,6 +552,7 @@ class HashGrid:
         lo = dr.full(mi.Float, -1.0, n_q)
         hi = rm * rm
         kk = dr.full(mi.UInt32, k, n_q)
+        k_op = dr.opaque(mi.UInt32, k)  # a literal k would recompile for every k
         r_k = dr.zeros(mi.Float, n_q)
         cnt = dr.zeros(mi.UInt32, n_q)
         done = ~act
@@ -561,7 +570,8 @@ class HashGrid:
                 if dr.width(lanes) == 0:
                     continue
                 g = lambda tp, v: dr.gather(tp, v, lanes)  # noqa: E731
-                args = (g(mi.Point3f, p), g(mi.Float, lo), g(mi.Float, hi), g(mi.UInt32, kk), k)
+                args = (g(mi.Point3f, p), g(mi.Float, lo), g(mi.Float, hi), g(mi.UInt32, kk),
+                        k_op)
                 if use_list:
                     found, rad, c, counted, fewer = self._knn_list_pass(*args)
                 else:
@@ -606,9 +616,9 @@ class HashGrid:
 
         st = (init, dr.zeros(mi.UInt32, n), dr.full(mi.Float, -1.0, n))
         return self._traverse(p, dr.sqrt(hi), hi, st, step, dr.full(mi.Bool, True, n), True,
-                              label)
+                              label, _UNROLL_KNN)
 
-    def _knn_list_pass(self, p, lo, hi, kk, k: int):
+    def _knn_list_pass(self, p, lo, hi, kk, k: mi.UInt32):
         """List pass of :meth:`knn` (lanes with ``kk <= KNN_LIST``): keeps the ``KNN_LIST``
         smallest ``d2`` of the bracket sorted in registers; the rank-kk entry is the answer.
         Returns ``(found, r_k, count, counted, fewer)``; ``count`` holds where ``counted``."""
@@ -643,7 +653,7 @@ class HashGrid:
         c = dr.select(fewer, total, (k - kk) + c_br)
         return dr.full(mi.Bool, True, n), r_k, c, counted, fewer
 
-    def _knn_hist_pass(self, p, lo, hi, kk, k: int):
+    def _knn_hist_pass(self, p, lo, hi, kk, k: mi.UInt32):
         """Histogram pass of :meth:`knn` (lanes with ``kk > KNN_LIST``): counts the bracket's
         values into ``KNN_BINS`` sub-brackets (cumulative ``C_i = #(d2 <= e_i)``) and moves
         the bracket to the one holding rank kk. Finishes a lane early when its bracket holds
