@@ -14,6 +14,8 @@ optional kernel weights photons by distance to reduce blur at edges:
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import drjit as dr
 import mitsuba as mi
 
@@ -52,6 +54,8 @@ def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
     ``radius`` is a python float or per-lane mi.Float. Returns (L_r, photon count).
     """
     ctx = smooth_context()
+    if isinstance(radius, (int, float)):
+        radius = dr.opaque(mi.Float, float(radius))  # a literal would recompile per value
     r2 = dr.square(mi.Float(radius))
     view_side = dr.sign(dr.dot(si.to_world(si.wi), si.n))
 
@@ -114,3 +118,68 @@ def knn_radius(grid, p, k: int, r_max: float, active=True, r_guess: float | None
         dr.scatter(r, r2, again)
         dr.scatter(n, n2, again)
     return r, n >= k
+
+
+# ---------------------- precomputed irradiance (final-gathering lookups) ----------------------
+# Christensen, "Faster photon map global illumination" (1999), as Jensen (2001, §7.3)
+# recommends for final gathering: irradiance is estimated once at a subset of the photon
+# positions; a gather ray then averages the few precomputed values near its hit instead of
+# searching k photons. Exact for Lambertian surfaces (L = ρ/π · E); callers use the direct
+# estimate where a BSDF has glossy lobes.
+
+@dataclass
+class IrradianceCache:
+    position: object   # mi.Point3f of the chosen photons
+    normal: object     # mi.Normal3f, turned to the side light arrived from
+    irradiance: object # mi.Spectrum E at each point
+    grid: object       # HashGrid over the points
+    radius: float      # lookup radius (about `points_per_lookup` points at mean density)
+
+
+def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
+                          stride: int = 4, points_per_lookup: int = 8) -> IrradianceCache | None:
+    """Irradiance at every stride-th photon from the photons on the same side and surface.
+
+    The estimate uses the fixed radius that holds k photons at the scene's mean photon
+    density (capped at r_max): one grid pass; a k-NN search per point cost ~10x more
+    and the final gather averages the difference away.
+    """
+    from .search.grid import HashGrid
+
+    n = len(photons)
+    if n == 0:
+        return None
+    idx = dr.arange(mi.UInt32, 0, n, stride)
+    p = dr.gather(mi.Point3f, photons.position, idx)
+    n_o = dr.gather(mi.Normal3f, photons.normal, idx)
+    r = min(r_max, density_radius(n, area, k, factor=1.0) or r_max)
+
+    def irradiance(j, d2, mask):
+        wi = dr.gather(mi.Vector3f, photons.wi, j, mask)
+        nj = dr.gather(mi.Normal3f, photons.normal, j, mask)
+        ok = mask & (dr.dot(wi, n_o) > 0) & (dr.dot(nj, n_o) > 0.5)
+        return dr.select(ok, dr.gather(mi.Spectrum, photons.flux, j, mask), 0.0)
+
+    acc, _ = grid.range_query(p, r, irradiance, mi.Spectrum(0.0))
+    E = mi.Spectrum(acc / (dr.pi * dr.square(dr.opaque(mi.Float, r))))
+    dr.eval(p, n_o, E)
+    m = dr.width(idx)
+    radius = density_radius(m, area, points_per_lookup, factor=1.0) or r_max
+    radius = min(radius, r_max)
+    return IrradianceCache(p, n_o, E, HashGrid(p, radius), radius)
+
+
+def cached_radiance(cache: IrradianceCache, si, bsdf, active=True):
+    """Diffuse outgoing radiance ρ/π · E at si from the irradiance cache (zero if none near)."""
+    n_view = dr.mulsign(si.n, dr.dot(si.n, si.to_world(si.wi)))
+
+    def average(j, d2, mask):
+        nj = dr.gather(mi.Normal3f, cache.normal, j, mask)
+        ok = mask & (dr.dot(nj, n_view) > 0.7)
+        return (dr.select(ok, dr.gather(mi.Spectrum, cache.irradiance, j, mask), 0.0),
+                dr.select(ok, 1.0, 0.0))
+
+    (E, w), _ = cache.grid.range_query(si.p, cache.radius, average,
+                                       (mi.Spectrum(0.0), mi.Float(0.0)), active)
+    albedo = bsdf.eval_diffuse_reflectance(si, active)
+    return dr.select(active & (w > 0), albedo * dr.inv_pi * E / dr.maximum(w, 1.0), 0.0)

@@ -199,8 +199,11 @@ def z_test(img_mean, img_var, ref_mean, ref_var, alpha: float = 0.01,
         tested = np.broadcast_to(m if a.ndim == 2 else m[..., None], a.shape).copy()
 
     v = va + vb
-    z = (a - b) / np.sqrt(np.maximum(v, var_floor)) if var_floor > 0 else \
-        np.divide(a - b, np.sqrt(v), out=np.where(a == b, 0.0, np.copysign(np.inf, a - b)), where=v > 0)
+    if var_floor > 0:
+        z = (a - b) / np.sqrt(np.maximum(v, var_floor))
+    else:   # exactly known values: z = 0 if equal, +-inf otherwise
+        z = np.divide(a - b, np.sqrt(v), where=v > 0,
+                      out=np.where(a == b, 0.0, np.copysign(np.inf, a - b)))
     z = np.where(tested, z, 0.0)
     if img_dof is None and ref_dof is None:
         p = _normal_two_sided(np.abs(z))
@@ -260,7 +263,8 @@ def _student_two_sided(t: np.ndarray, nu: np.ndarray) -> np.ndarray:
     big = np.isfinite(nu) & (nu > 200)
     if big.any():
         n = nu[big]
-        out[big] = _normal_two_sided(np.sqrt((n - 2 / 3 + 1 / (10 * n)) * np.log1p(t[big] ** 2 / n)))
+        z = np.sqrt((n - 2 / 3 + 1 / (10 * n)) * np.log1p(t[big] ** 2 / n))
+        out[big] = _normal_two_sided(z)
     small = nu <= 200
     if small.any():
         tt, nn = t[small], nu[small]
@@ -340,6 +344,8 @@ def _sidecar_path(scene) -> Path:
     for suffix in (".var.exr", ".mask.exr", ".exr", ".json"):
         if name.endswith(suffix):
             return p.with_name(name[: -len(suffix)] + ".json")
+    if p.suffix == "":
+        return p.with_name(name + ".json")     # folder/scene-name
     raise ValueError(f"not a scene name, scene file or reference file: {scene!r}")
 
 

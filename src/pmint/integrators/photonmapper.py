@@ -18,7 +18,8 @@ import logging
 import drjit as dr
 import mitsuba as mi
 
-from ..estimators import KERNELS, delta_context, density_radius, knn_radiance, smooth_context
+from ..estimators import (KERNELS, cached_radiance, delta_context, density_radius, knn_radiance,
+                          precompute_irradiance, smooth_context)
 from ..params import Params
 from ..scene_info import scene_features
 from ..search.grid import HashGrid
@@ -80,10 +81,13 @@ class PhotonMapper(mi.SamplingIntegrator):
          instead of gathering (fast preview; it shows why final gathering exists). (Default: true)
      * - gather_lookup
        - |string|
-       - Global-map lookups of final-gather rays: ``radius`` uses the fixed radius that
-         holds ``lookup_size`` photons at the scene's mean photon density (capped by the
-         lookup radius; one grid pass, several times faster), ``knn`` the exact k nearest
-         as everywhere else. (Default: radius)
+       - Global-map lookups of final-gather rays. ``precomputed``: irradiance estimated
+         once at every 4th photon (Christensen 1999; Jensen 2001, §7.3), a gather ray
+         averages the few values near its hit and multiplies by the diffuse albedo there;
+         exact for Lambertian surfaces, so hits on BSDFs with glossy lobes use ``radius``.
+         ``radius``: the fixed radius that holds ``lookup_size`` photons at the scene's
+         mean photon density (capped by the lookup radius; one grid pass). ``knn``: the
+         exact k nearest, as everywhere else (slowest). (Default: precomputed)
      * - max_depth
        - |int|
        - Longest photon path in segments; -1 is unlimited (Russian roulette ends
@@ -132,7 +136,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         self.direct_samples = p.int("direct_samples", 16, 0)
         self.glossy_samples = p.int("glossy_samples", 32, 0)
         self.final_gather = p.bool("final_gather", True)
-        self.gather_lookup = p.choice("gather_lookup", "radius", ("radius", "knn"))
+        self.gather_lookup = p.choice("gather_lookup", "precomputed", ("precomputed", "radius", "knn"))
         self.max_depth = p.int("max_depth", -1, 1, allow_infinite=True)
         self.rr_depth = p.int("rr_depth", 1, 1)
         self.max_specular_depth = p.int("max_specular_depth", 8, 0)
@@ -180,11 +184,21 @@ class PhotonMapper(mi.SamplingIntegrator):
             # waste less), and the first k-NN search stops at 1.5 r_typ.
             r_typ = density_radius(len(pm), feat.smooth_area, k, factor=1.0) if k else None
             cell = 2.0 * r if r_typ is None else min(2.0 * r, r_typ)
+            if len(pm):
+                # Store the photons in grid order: queries then read neighbouring photons
+                # from neighbouring memory (random gathers made the queries memory-bound).
+                pm = pm.take(HashGrid(pm.position, cell).order)
+                maps[name] = pm
             maps[name + "_grid"] = HashGrid(pm.position, cell) if len(pm) else None
             maps[name + "_guess"] = None if r_typ is None else 1.5 * r_typ
             if len(pm) == 0:
                 left_out[name] = "photon tracing stored no photon (nothing reached a non-delta surface)"
                 maps[name] = None
+        maps["irradiance_cache"] = None
+        if maps.get("global_map") is not None and self.final_gather and self.gather_lookup == "precomputed":
+            maps["irradiance_cache"] = precompute_irradiance(
+                maps["global_map"], maps["global_map_grid"], max(self.lookup_size, 8),
+                maps["radius_global"], feat.smooth_area)
         for name, why in left_out.items():
             log.info("photonmapper: no %s (%s)", name.replace("_", " "), why)
         self.stats = {
@@ -276,6 +290,18 @@ class PhotonMapper(mi.SamplingIntegrator):
                             r_guess=maps[which + "_map_guess"])
         return L
 
+    def gather_estimate(self, maps, si, flags, active):
+        """Outgoing radiance (non-delta lobes) at final-gather hits from the global map."""
+        cache = maps.get("irradiance_cache")
+        if cache is None:
+            return self.estimate(maps, "global", si, active, gather=True)
+        glossy = mi.has_flag(flags, mi.BSDFFlags.Glossy)
+        dr.eval(si, active, glossy)
+        L = cached_radiance(cache, si, si.bsdf(), active & ~glossy)
+        if dr.any(active & glossy):
+            L += self.estimate(maps, "global", si, active & glossy, gather=True)
+        return L
+
     def shade(self, scene, maps, si, seed):
         """f_r,D · L_i at camera vertices ``si`` (a compact batch)."""
         n = dr.width(si.p)
@@ -355,7 +381,7 @@ class PhotonMapper(mi.SamplingIntegrator):
             bsdf = si.bsdf(ray)
             flags = bsdf.flags()
             smooth = active & mi.has_flag(flags, mi.BSDFFlags.Smooth)
-            out += dr.select(smooth, beta * self.estimate(maps, "global", si, smooth, gather=True), 0.0)
+            out += dr.select(smooth, beta * self.gather_estimate(maps, si, flags, smooth), 0.0)
             if depth == self.max_specular_depth:
                 break
             delta = active & mi.has_flag(flags, mi.BSDFFlags.Delta)

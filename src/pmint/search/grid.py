@@ -16,22 +16,26 @@ Build (sort by slot, count per slot, exclusive prefix sum)
     Dr.Jit's stable LSD radix sort (itself a few counting-sort passes). An atomic placement
     (``scatter_inc``) orders the points of a slot by thread scheduling, so float sums over a
     cell would change from run to run; the radix sort is deterministic, keeps increasing
-    point index within a slot, and measured about 3x faster for 4 M points on LLVM.
+    point index within a slot, and measured about 3x faster for 4 M points on LLVM. Each
+    point's 16-byte record (position, original index) is then scattered to its rank.
 
     The slot of a cell is its Morton code inside blocks of ``2^b`` cells per axis, plus
     Teschner et al.'s (2003) hash of the block coordinates (SmallVCM's hash). Neighbouring
-    cells thus land in nearby slots and their points in nearby memory, which matters more
-    than anything else for query speed: the loop is bound by memory latency.
+    cells thus land in nearby slots and their points in nearby memory. Queries are bound by
+    memory latency: for spatially coherent queries this measured 1.6x faster than the plain
+    hash.
 
 Query (one flattened loop)
     A query visits every cell of the box ``floor((p -+ r - origin) / cell_size)`` (per axis,
     clamped to the occupied cells): about 2 x 2 x 2 cells when ``r = cell_size / 2``, fewer
     for smaller radii. The visit is ONE symbolic ``dr.while_loop`` whose state is the current
     cell, the cursor ``j`` into the sorted arrays, the end of the current slot's range and the
-    accumulator. Each iteration processes the point at ``j`` (if ``j < end``) and, once the
-    range is exhausted, steps to the next cell of the box and loads its slot range. Nested
-    symbolic loops are avoided on purpose: they gave wrong results in this project's
+    accumulator. Each iteration processes the next few points of the range (2 or 4, unrolled:
+    the cell step below runs on every SIMD lane every iteration, so it is amortised) and,
+    once the range is exhausted, steps to the next cell of the box and loads its slot range.
+    Nested symbolic loops are avoided on purpose: they gave wrong results in this project's
     experiments (``shared/guide/DRJIT_NOTES.md``), and a flat loop keeps SIMD lanes busier.
+    A query may itself run inside a caller's symbolic loop (VCM merging at camera vertices).
 
     Two cells of a box may hash to the same slot. Each point's own cell is recomputed from its
     stored position (the build's float expression, so bit-identical) and a point is accepted
@@ -58,7 +62,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Any, Callable
+from typing import Callable
 
 import drjit as dr
 import mitsuba as mi
@@ -233,7 +237,9 @@ class HashGrid:
             self.cell_offsets = dr.opaque(mi.UInt32, 0, T + 1)
             return
 
-        pos = dr.gather(mi.Point3f, pos, idx)
+        if n < n_in:
+            pos = dr.gather(mi.Point3f, pos, idx)
+            dr.eval(pos)  # read by seven kernels below
         lo = mi.Point3f(dr.min(pos.x), dr.min(pos.y), dr.min(pos.z))
         hi = mi.Point3f(dr.max(pos.x), dr.max(pos.y), dr.max(pos.z))
         dr.eval(lo, hi)
@@ -259,22 +265,28 @@ class HashGrid:
 
         # ---------------------- Sort points by slot ----------------------
         perm = dr.argsort(slot)  # stable: equal slots keep increasing original index
-        self.order = dr.gather(mi.UInt32, idx, perm)
-        sorted_slot = dr.gather(mi.UInt32, slot, perm)
-        spos = dr.gather(mi.Point3f, pos, perm)
+        rank = dr.empty(mi.UInt32, n)
+        dr.scatter(rank, dr.arange(mi.UInt32, n), perm)
         # One 16-byte record per sorted point (x, y, z, original index bits), read by one
         # packet gather per loop iteration (measured faster than three or four gathers).
-        self._records = dr.zeros(mi.Float, 4 * n)
-        dr.scatter(self._records,
-                   mi.Vector4f(spos.x, spos.y, spos.z, dr.reinterpret_array(mi.Float, self.order)),
-                   dr.arange(mi.UInt32, n))
+        # Scattered to its rank, not gathered through perm: one random 16-byte write per
+        # point instead of four random 4-byte reads (measured 25% faster build).
+        self._records = dr.empty(mi.Float, 4 * n)
+        dr.scatter(self._records, mi.Vector4f(pos.x, pos.y, pos.z,
+                                              dr.reinterpret_array(mi.Float, idx)), rank)
+        dr.eval(self._records)
+        i = dr.arange(mi.UInt32, n)
+        self.order = dr.reinterpret_array(
+            mi.UInt32, dr.gather(mi.Float, self._records, 4 * i + 3))
 
         # ---------------------- Count per slot, exclusive prefix sum ----------------------
-        # Counting the sorted slots keeps the atomics coherent; integer sums are exact.
+        # Slots recomputed from the sorted records: coherent atomics; integer sums are exact.
+        rec = dr.gather(mi.Vector4f, self._records, i)
+        sorted_slot = self._hash(self._cell_of(mi.Point3f(rec.x, rec.y, rec.z)))
         counts = dr.zeros(mi.UInt32, T + 1)
         dr.scatter_add(counts, mi.UInt32(1), sorted_slot)
         self.cell_offsets = dr.prefix_sum(counts)
-        dr.eval(self.order, self._records, self.cell_offsets, self.origin, self._dims)
+        dr.eval(self.order, self.cell_offsets, self.origin, self._dims)
 
     # ------------------------------------------------------------------ views
 
@@ -455,8 +467,9 @@ class HashGrid:
             fn: ``fn(j, d2, mask) -> value``: ``j`` (``mi.UInt32``) the original point index,
                 ``d2`` (``mi.Float``) the squared distance, ``mask`` (``mi.Bool``) the lanes
                 whose point is inside the radius. Called inside the loop body (it may gather
-                point data, evaluate a BSDF); must return the PyTree structure of ``init``.
-                Values on lanes where ``mask`` is False are ignored.
+                point data, evaluate a BSDF), traced twice per iteration (the loop is
+                unrolled); must return the PyTree structure of ``init``. Values on lanes
+                where ``mask`` is False are ignored.
             init: initial accumulator: a Dr.Jit array or a tuple/list/dict/NamedTuple of them.
             active: optional ``mi.Bool``; inactive query lanes return ``init`` and count 0.
             sorted_index: pass ``fn`` the sorted position ``i`` instead (point ``order[i]``),
@@ -663,7 +676,8 @@ class HashGrid:
         B = KNN_BINS
         base = dr.maximum(lo, 0.0)
         w = hi - base
-        # fma: the loop and the selection below must compute bit-identical edges.
+        # fma is rounded once: if the loop and the selection below land in different kernels,
+        # both recompute bit-identical edges.
         edges = [dr.minimum(dr.fma(w, i / B, base), hi) for i in range(1, B)]
 
         def update(st, d2, m):

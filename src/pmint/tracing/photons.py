@@ -36,9 +36,9 @@ log = logging.getLogger("pmint")
 SAFETY_MAX_DEPTH = 1024
 #: Photon paths traced per wavefront chunk (bounds the memory of in-flight state).
 DEFAULT_CHUNK = 1 << 21
-#: Bytes one stored record takes per spectral channel count (position, wi, flux, depth, flag).
+#: Bytes of one stored record (position, wi, flux, depth, caustic flag, normal).
 def record_bytes(channels: int) -> int:
-    return 12 + 12 + 4 * channels + 4 + 1
+    return 12 + 12 + 4 * channels + 4 + 1 + 12
 
 
 @dataclass
@@ -49,6 +49,7 @@ class PhotonMap:
     flux: object            # mi.Spectrum; already divided by n_paths
     depth: object           # mi.UInt32, segments from the light (1 = direct illumination)
     caustic: object         # mi.Bool, path so far is L S+ (only delta scattering before)
+    normal: object          # mi.Normal3f, geometric normal turned to the side the photon came from
     n_paths: int            # N in Φ_total / N: photon paths emitted for this map
     n_dropped: int = 0      # records dropped because their flux was not finite
     n_capped: int = 0       # paths cut by SAFETY_MAX_DEPTH
@@ -60,11 +61,14 @@ class PhotonMap:
 
     def select(self, mask) -> "PhotonMap":
         """The records where ``mask`` holds (same bookkeeping)."""
-        idx = dr.compress(mask)
+        return self.take(dr.compress(mask))
+
+    def take(self, idx) -> "PhotonMap":
+        """The records at indices ``idx``, in that order (same bookkeeping)."""
         g = lambda x: dr.gather(type(x), x, idx)
         return PhotonMap(g(self.position), g(self.wi), g(self.flux), g(self.depth),
-                         g(self.caustic), self.n_paths, self.n_dropped, self.n_capped,
-                         list(self.emitted_flux))
+                         g(self.caustic), g(self.normal), self.n_paths, self.n_dropped,
+                         self.n_capped, self.n_rays, list(self.emitted_flux))
 
     def total_flux(self) -> list:
         """Σ Φ_p per channel over all records (python floats)."""
@@ -75,7 +79,7 @@ class PhotonMap:
 
 def empty_map(n_paths: int, emitted=None) -> PhotonMap:
     return PhotonMap(mi.Point3f(), mi.Vector3f(), mi.Spectrum(), mi.UInt32(), mi.Bool(),
-                     n_paths, emitted_flux=list(emitted or []))
+                     mi.Normal3f(), n_paths, emitted_flux=list(emitted or []))
 
 
 def check_count(name: str, value, minimum: int = 1) -> int:
@@ -192,7 +196,8 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
             store &= caustic
         keep = store & finite
         bad = store & ~finite
-        rec = [si.p, -ray.d, flux, depth, caustic]
+        n_side = dr.mulsign(si.n, dr.dot(si.n, -ray.d))
+        rec = [si.p, -ray.d, flux, depth, caustic, mi.Normal3f(n_side)]
 
         # ----------------------- scatter (importance transport) -----------------------
         go = hit & finite
