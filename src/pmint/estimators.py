@@ -170,7 +170,11 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
 
 
 def cached_radiance(cache: IrradianceCache, si, bsdf, active=True):
-    """Diffuse outgoing radiance ρ/π · E at si from the irradiance cache (zero if none near)."""
+    """(ρ/π · E, found): diffuse outgoing radiance at si from the irradiance cache.
+
+    ``found`` is false where no cached point lies within the lookup radius (sparse
+    photons); callers must estimate those lanes otherwise, or the image darkens there.
+    """
     n_view = dr.mulsign(si.n, dr.dot(si.n, si.to_world(si.wi)))
 
     def average(j, d2, mask):
@@ -182,4 +186,5 @@ def cached_radiance(cache: IrradianceCache, si, bsdf, active=True):
     (E, w), _ = cache.grid.range_query(si.p, cache.radius, average,
                                        (mi.Spectrum(0.0), mi.Float(0.0)), active)
     albedo = bsdf.eval_diffuse_reflectance(si, active)
-    return dr.select(active & (w > 0), albedo * dr.inv_pi * E / dr.maximum(w, 1.0), 0.0)
+    found = active & (w > 0)
+    return dr.select(found, albedo * dr.inv_pi * E / dr.maximum(w, 1.0), 0.0), found

@@ -84,10 +84,12 @@ class PhotonMapper(mi.SamplingIntegrator):
        - Global-map lookups of final-gather rays. ``precomputed``: irradiance estimated
          once at every 4th photon (Christensen 1999; Jensen 2001, §7.3), a gather ray
          averages the few values near its hit and multiplies by the diffuse albedo there;
-         exact for Lambertian surfaces, so hits on BSDFs with glossy lobes use ``radius``.
-         ``radius``: the fixed radius that holds ``lookup_size`` photons at the scene's
-         mean photon density (capped by the lookup radius; one grid pass). ``knn``: the
-         exact k nearest, as everywhere else (slowest). (Default: precomputed)
+         exact for Lambertian surfaces, so hits on BSDFs with glossy lobes (and hits with
+         no cached point near) use ``radius``. ``radius``: the fixed radius that holds
+         ``lookup_size``/4 photons at the scene's mean photon density (capped by the lookup
+         radius; one grid pass; half the k-NN radius, so half its blur at edges, the
+         gather averaging the noise). Camera vertices always use the k nearest.
+         (Default: precomputed)
      * - max_depth
        - |int|
        - Longest photon path in segments; -1 is unlimited (Russian roulette ends
@@ -136,7 +138,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         self.direct_samples = p.int("direct_samples", 16, 0)
         self.glossy_samples = p.int("glossy_samples", 32, 0)
         self.final_gather = p.bool("final_gather", True)
-        self.gather_lookup = p.choice("gather_lookup", "precomputed", ("precomputed", "radius", "knn"))
+        self.gather_lookup = p.choice("gather_lookup", "precomputed", ("precomputed", "radius"))
         self.max_depth = p.int("max_depth", -1, 1, allow_infinite=True)
         self.rr_depth = p.int("rr_depth", 1, 1)
         self.max_specular_depth = p.int("max_specular_depth", 8, 0)
@@ -197,7 +199,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         maps["irradiance_cache"] = None
         if maps.get("global_map") is not None and self.final_gather and self.gather_lookup == "precomputed":
             maps["irradiance_cache"] = precompute_irradiance(
-                maps["global_map"], maps["global_map_grid"], max(self.lookup_size, 8),
+                maps["global_map"], maps["global_map_grid"], max(self.lookup_size // 4, 8),
                 maps["radius_global"], feat.smooth_area)
         for name, why in left_out.items():
             log.info("photonmapper: no %s (%s)", name.replace("_", " "), why)
@@ -279,9 +281,12 @@ class PhotonMapper(mi.SamplingIntegrator):
             return mi.Spectrum(0.0)
         k = self.lookup_size if which == "global" else self.caustic_lookup_size
         r_max = maps["radius_" + which]
-        if gather and self.gather_lookup == "radius" and k > 0:
+        if gather and k > 0:
+            # A quarter of lookup_size at the mean density: half the radius of a k-NN
+            # estimate, so half its blur bias at edges (measured: Cornell ceiling -2.4 %
+            # -> -1 %); the final gather averages the extra noise.
             r_typ = maps[which + "_map_guess"]
-            r_max, k = (min(r_max, r_typ / 1.5) if r_typ else r_max), 0
+            r_max, k = (min(r_max, 0.5 * r_typ / 1.5) if r_typ else r_max), 0
         # Materialise the inputs: otherwise each call site fuses its own ray tracing into
         # the query kernels and compiles a new kernel (seconds each for BSDF-rich scenes).
         dr.eval(si, active)
@@ -297,9 +302,11 @@ class PhotonMapper(mi.SamplingIntegrator):
             return self.estimate(maps, "global", si, active, gather=True)
         glossy = mi.has_flag(flags, mi.BSDFFlags.Glossy)
         dr.eval(si, active, glossy)
-        L = cached_radiance(cache, si, si.bsdf(), active & ~glossy)
-        if dr.any(active & glossy):
-            L += self.estimate(maps, "global", si, active & glossy, gather=True)
+        L, found = cached_radiance(cache, si, si.bsdf(), active & ~glossy)
+        direct = active & ~found   # glossy lobes, or no cached point near
+        dr.eval(L, direct)
+        if dr.any(direct):
+            L += self.estimate(maps, "global", si, direct, gather=True)
         return L
 
     def shade(self, scene, maps, si, seed):

@@ -1,0 +1,472 @@
+"""pmint.search.grid.HashGrid against a numpy brute force.
+
+Reference distances are computed in float64 from the float32 coordinates, which is exact up
+to 2^-53. The grid works in float32: its squared distance carries a relative error of a few
+units of u = 2^-24, and r*r one more. A point whose exact squared distance lies within
+BAND * r^2 of r^2 may therefore fall on either side; query lanes holding such a point are
+checked against the [strictly inside, inside-or-on-band] range instead of exact equality
+(random data almost never produce one; the test asserts so).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "src"))
+try:  # Sets DRJIT_LIBLLVM_PATH to a working LLVM if nothing imported drjit yet.
+    import _pmint_llvm  # noqa: F401
+except ImportError:
+    pass
+
+import drjit as dr  # noqa: E402
+import mitsuba as mi  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from pmint.search.grid import KNN_LIST, HashGrid  # noqa: E402
+
+U = 2.0 ** -24
+BAND = 8 * U  # decision band around r^2, relative (float32 d2: <= ~5u, r*r: u)
+
+
+@pytest.fixture(autouse=True)
+def _variant():
+    mi.set_variant("llvm_ad_rgb")
+    yield
+
+
+# ---------------------------------------------------------------------- helpers
+
+def point3f(a):
+    a = np.asarray(a, dtype=np.float32).reshape(-1, 3)
+    return mi.Point3f(mi.Float(a[:, 0]), mi.Float(a[:, 1]), mi.Float(a[:, 2]))
+
+
+def exact_d2(P, Q):
+    """(n_q, n) exact squared distances of float32 points."""
+    if len(P) == 0:
+        return np.zeros((len(Q), 0))
+    P = np.asarray(P, np.float32).astype(np.float64)
+    Q = np.asarray(Q, np.float32).astype(np.float64)
+    return ((Q[:, None, :] - P[None, :, :]) ** 2).sum(-1)
+
+
+def reference(P, Q, r, w):
+    """Inside masks (strict and loose) and the lanes where they differ."""
+    r = np.broadcast_to(np.asarray(r, np.float32).astype(np.float64), (len(Q),))[:, None]
+    d2 = exact_d2(P, Q)
+    r2 = r * r
+    strict = d2 <= r2 * (1 - BAND)
+    loose = d2 <= r2 * (1 + BAND)
+    ambiguous = (strict != loose).any(1)
+    return d2, strict, loose, ambiguous
+
+
+def sum_tol(count, abs_sum):
+    # Recursive float32 summation: |error| <= count * u * sum|terms| (Higham's gamma_n).
+    return 2.0 * (count + 2) * U * abs_sum + 1e-30
+
+
+def check_range(grid, P, Q, r, w, active_pts=None, **kw):
+    """range_query's count, weight sum and a tuple output against numpy."""
+    W = mi.Float(w)
+
+    def fn(j, d2, m):
+        wj = dr.gather(mi.Float, W, j, m)
+        return (wj, mi.Color3f(1.0, wj * 2.0, d2))
+
+    radius = mi.Float(np.asarray(r, np.float32)) if np.ndim(r) else float(r)
+    (acc_w, acc_c), cnt = grid.range_query(point3f(Q), radius, fn,
+                                           (mi.Float(0.0), mi.Color3f(0.0)), **kw)
+    cnt = cnt.numpy()
+    acc_w = acc_w.numpy()
+    acc_c = np.stack([acc_c.x.numpy(), acc_c.y.numpy(), acc_c.z.numpy()], 1)
+
+    d2, strict, loose, amb = reference(P, Q, r, w)
+    if active_pts is not None:
+        strict &= active_pts[None]
+        loose &= active_pts[None]
+    assert amb.mean() < 0.05, "test data too close to the decision boundary"
+    ok = ~amb
+    n_ref = strict.sum(1)
+    np.testing.assert_array_equal(cnt[ok], n_ref[ok])
+    assert np.all((cnt[amb] >= n_ref[amb]) & (cnt[amb] <= loose.sum(1)[amb]))
+
+    ref_w = (strict * w[None].astype(np.float64)).sum(1)
+    ref_d2 = (strict * d2).sum(1)
+    tol_w = sum_tol(n_ref, np.abs(ref_w))
+    np.testing.assert_array_less(np.abs(acc_w - ref_w)[ok], tol_w[ok] * 2 + 1e-30)
+    np.testing.assert_array_less(np.abs(acc_c[:, 1] - 2 * ref_w)[ok], 2 * tol_w[ok] * 2 + 1e-30)
+    np.testing.assert_array_equal(acc_c[:, 0][ok], n_ref[ok])
+    # d2 itself carries ~5u relative error per term on top of the summation.
+    tol_d2 = sum_tol(n_ref, ref_d2) + 8 * U * ref_d2
+    np.testing.assert_array_less(np.abs(acc_c[:, 2] - ref_d2)[ok], tol_d2[ok] + 1e-30)
+    return cnt
+
+
+def knn_reference(P, Q, k, r_max):
+    """Exact k-th nearest distance, or r_max when fewer than k lie within r_max."""
+    d2 = exact_d2(P, Q)
+    r2 = np.float64(np.float32(r_max)) ** 2
+    out = np.full(len(Q), np.float32(r_max), np.float64)
+    n_in = (d2 <= r2).sum(1)
+    srt = np.sort(np.where(d2 <= r2, d2, np.inf), 1)
+    have = n_in >= k
+    if srt.shape[1] >= k:
+        out[have] = np.sqrt(srt[have, k - 1])
+    return out, n_in, d2
+
+
+def check_knn(grid, P, Q, k, r_max):
+    rk, cnt = grid.knn(point3f(Q), k, r_max)
+    rk, cnt = rk.numpy().astype(np.float64), cnt.numpy()
+    ref, n_in, d2 = knn_reference(P, Q, k, r_max)
+    have = n_in >= k
+    # Distances: 5u relative in d2 (2.5u in r), sqrt rounding u, round-up step 2u.
+    np.testing.assert_allclose(rk, ref, rtol=1e-6, atol=0)
+    # Fewer than k within r_max: r_max itself and every point found.
+    np.testing.assert_array_equal(rk[~have], np.float32(r_max))
+    # count == points within r_k, as a range query with r_k counts them.
+    again = grid.count(point3f(Q), mi.Float(rk.astype(np.float32))).numpy()
+    np.testing.assert_array_equal(cnt, again)
+    near = np.abs(d2 - rk[:, None] ** 2) <= BAND * rk[:, None] ** 2
+    lo = (d2 <= rk[:, None] ** 2 * (1 - BAND)).sum(1)
+    hi = (d2 <= rk[:, None] ** 2 * (1 + BAND)).sum(1)
+    assert np.all((cnt >= lo) & (cnt <= hi))
+    exact = ~near.any(1) | ~have
+    np.testing.assert_array_equal(cnt[exact & ~have], n_in[exact & ~have])
+    assert np.all(cnt[have] >= k)
+    assert np.all(cnt[~have] < k)
+    return rk, cnt
+
+
+def queries(rng, P, cell, n=160):
+    """Random queries around the points (some outside), on points, on cell borders, far."""
+    if len(P):
+        lo, hi = P.min(0), P.max(0)
+    else:
+        lo, hi = np.zeros(3, np.float32), np.ones(3, np.float32)
+    ext = np.maximum(hi - lo, cell)
+    q = [lo - 0.2 * ext + rng.random((n, 3)) * 1.4 * ext]
+    if len(P):
+        q.append(P[rng.integers(0, len(P), 40)])
+        border = P[rng.integers(0, len(P), 40)].astype(np.float64)
+        k = np.round((border - lo) / cell)
+        q.append(lo + k * cell)  # on cell borders (up to float rounding)
+    q.append(np.array([[1e3, 1e3, 1e3], [-1e3, 0, 0]]) + lo)
+    return np.concatenate(q).astype(np.float32)
+
+
+# ---------------------------------------------------------------------- point sets
+
+def uniform(rng, n=3000):
+    return rng.random((n, 3)).astype(np.float32)
+
+
+def clustered(rng, n=3000):
+    centres = rng.random((5, 3))
+    return (centres[rng.integers(0, 5, n)] + 0.02 * rng.standard_normal((n, 3))).astype(np.float32)
+
+
+def duplicates(rng, n=3000):
+    base = rng.random((200, 3)).astype(np.float32)
+    return base[rng.integers(0, 200, n)]
+
+
+def plane(rng, n=3000):
+    p = rng.random((n, 3)).astype(np.float32)
+    p[:, 2] = 0.5
+    return p
+
+
+def offset(rng, n=3000):
+    return (rng.random((n, 3)) + 1e4).astype(np.float32)
+
+
+def tiny(rng):
+    return np.array([[0.3, 0.6, 0.9]], np.float32)
+
+
+SETS = {"uniform": uniform, "clustered": clustered, "duplicates": duplicates,
+        "plane": plane, "offset": offset, "tiny": tiny}
+
+
+@pytest.mark.parametrize("name", list(SETS))
+def test_range_query_matches_brute_force(name):
+    rng = np.random.default_rng(sum(map(ord, name)))
+    P = SETS[name](rng)
+    cell = 0.1
+    grid = HashGrid(point3f(P), cell)
+    assert grid.n_points == len(P)
+    Q = queries(rng, P, cell)
+    w = rng.random(len(P)).astype(np.float32)
+    for r in (0.05, 0.031, 0.17):  # r = cell/2, smaller, larger than cell/2 (3-4 cells)
+        check_range(grid, P, Q, r, w)
+    # SPPM-style per-query radii up to twice cell / 2.
+    radii = (rng.random(len(Q)) * 0.1).astype(np.float32)
+    cnt = check_range(grid, P, Q, radii, w)
+    np.testing.assert_array_equal(grid.count(point3f(Q), mi.Float(radii)).numpy(), cnt)
+    if name == "duplicates":
+        assert cnt.max() >= 30  # tied copies really were counted together
+
+
+def test_small_table_collisions():
+    rng = np.random.default_rng(3)
+    P = uniform(rng, 2000)
+    grid = HashGrid(point3f(P), 0.1, table_size=4)
+    assert grid.table_size == 4
+    # 1000 cells in 4 slots: every box holds colliding cells; the result must not change.
+    Q = queries(rng, P, 0.1)
+    w = rng.random(len(P)).astype(np.float32)
+    check_range(grid, P, Q, 0.05, w)
+    check_range(grid, P, Q, 0.23, w)
+    check_knn(grid, P, Q, 7, 0.12)
+
+
+def test_table_size_rounds_up_and_default():
+    P = point3f(np.random.default_rng(0).random((700, 3)))
+    assert HashGrid(P, 0.1, table_size=1000).table_size == 1024
+    assert HashGrid(P, 0.1).table_size == 2048  # next power of two >= max(2 * 700, 1024)
+    P = point3f(np.random.default_rng(0).random((3000, 3)))
+    assert HashGrid(P, 0.1).table_size == 8192
+
+
+def test_offsets_and_order_are_a_counting_sort():
+    rng = np.random.default_rng(5)
+    P = clustered(rng, 2500)
+    grid = HashGrid(point3f(P), 0.05, table_size=256)
+    order = grid.order.numpy()
+    off = grid.cell_offsets.numpy()
+    assert sorted(order.tolist()) == list(range(len(P)))
+    assert off[0] == 0 and off[-1] == len(P) and np.all(np.diff(off.astype(np.int64)) >= 0)
+    np.testing.assert_array_equal(grid.cell_start.numpy(), off[:-1])
+    np.testing.assert_array_equal(grid.cell_end.numpy(), off[1:])
+    # Every point of a slot range hashes to that slot; indices increase (stable sort).
+    o = grid.origin.numpy().ravel()
+    sp = np.stack([c.numpy() for c in (grid.sorted_positions.x, grid.sorted_positions.y,
+                                       grid.sorted_positions.z)], 1)
+    np.testing.assert_array_equal(sp, P[order])
+    cells = np.floor((sp - o) * np.float32(1 / 0.05)).astype(np.int32)
+    slots = grid._hash(mi.Vector3i(*[mi.Int32(cells[:, i]) for i in range(3)])).numpy()
+    for h in np.unique(slots):
+        a, b = off[h], off[h + 1]
+        assert np.all(slots[a:b] == h)
+        assert np.all(np.diff(order[a:b]) > 0)
+
+
+@pytest.mark.parametrize("name", ["uniform", "clustered", "duplicates", "plane", "offset"])
+def test_knn_matches_brute_force(name):
+    rng = np.random.default_rng(100 + sum(map(ord, name)))
+    P = SETS[name](rng, 2000)
+    grid = HashGrid(point3f(P), 0.1)
+    Q = queries(rng, P, 0.1, n=120)
+    for k, r_max in ((1, 0.05), (KNN_LIST, 0.08), (KNN_LIST + 1, 0.08), (40, 0.12)):
+        rk, cnt = check_knn(grid, P, Q, k, r_max)
+        if name == "duplicates" and k > 1:
+            assert np.any(cnt > k)  # ties at the k-th distance are all counted
+        if name == "uniform" and k == 40:
+            assert np.mean(rk < r_max) > 0.5  # the test exercises the refinement
+
+
+def test_knn_unbounded_and_large_k():
+    rng = np.random.default_rng(11)
+    P = clustered(rng, 1500)
+    grid = HashGrid(point3f(P), 0.05)
+    Q = queries(rng, P, 0.05, n=60)
+    check_knn(grid, P, Q, 5, math.inf)
+    calls = []
+    hist = grid._knn_hist_pass
+    grid._knn_hist_pass = lambda *a: (calls.append(dr.width(a[0])), hist(*a))[1]
+    check_knn(grid, P, Q, 300, 0.2)
+    assert len(calls) >= 2  # the rank needed more than one histogram refinement
+    del grid._knn_hist_pass
+    rk, cnt = check_knn(grid, P, Q, 2000, 0.3)  # more than exist: r_max, all found
+    assert np.all(rk == np.float32(0.3)) and np.all(cnt < 2000)
+
+
+def test_tiny_and_empty_sets():
+    rng = np.random.default_rng(2)
+    P = tiny(rng)
+    grid = HashGrid(point3f(P), 0.1)
+    Q = np.concatenate([P, P + np.float32(0.04), queries(rng, P, 0.1, n=20)])
+    check_range(grid, P, Q, 0.05, np.ones(1, np.float32))
+    rk, cnt = check_knn(grid, P, Q, 1, 0.05)
+    assert rk[0] == 0.0 and cnt[0] == 1
+
+    for pos, act in ((np.zeros((0, 3)), None), (P, mi.Bool(False))):
+        empty = HashGrid(point3f(pos), 0.1, active=act)
+        assert empty.n_points == 0
+        q = point3f(Q)
+        (acc, col), cnt = empty.range_query(q, 0.2, lambda j, d2, m: (d2, mi.Color3f(d2)),
+                                            (mi.Float(1.5), mi.Color3f(0.0)))
+        assert np.all(acc.numpy() == 1.5) and dr.width(acc) == len(Q)
+        assert np.all(cnt.numpy() == 0) and dr.width(cnt) == len(Q)
+        assert np.all(empty.count(q, 0.2).numpy() == 0)
+        rk, c = empty.knn(q, 3, 0.2)
+        assert np.all(rk.numpy() == 0) and np.all(c.numpy() == 0)
+
+
+def test_boundary_is_inclusive():
+    # Dyadic coordinates: every squared distance is exact in float32.
+    c = np.array([0.5, 0.5, 0.5], np.float32)
+    axes = np.concatenate([np.eye(3), -np.eye(3)]).astype(np.float32)
+    P = np.concatenate([c + 0.25 * axes, c + 0.5 * axes[:2], [c + 0.125]]).astype(np.float32)
+    grid = HashGrid(point3f(P), 0.5)
+    q = point3f(c)
+    assert grid.count(q, 0.25).numpy()[0] == 7  # six at exactly 0.25, one at 0.2165
+    below = float(np.nextafter(np.float32(0.25), np.float32(0)))
+    assert grid.count(q, below).numpy()[0] == 1
+    assert grid.count(q, 0.5).numpy()[0] == 9
+    rk, cnt = grid.knn(q, 2, 1.0)
+    assert rk.numpy()[0] == 0.25 and cnt.numpy()[0] == 7  # ties all counted
+    rk, cnt = grid.knn(q, 8, 1.0)
+    assert rk.numpy()[0] == 0.5 and cnt.numpy()[0] == 9
+    rk, cnt = grid.knn(q, 1, 0.2)  # nothing within r_max -> r_max, none found
+    assert rk.numpy()[0] == np.float32(0.2) and cnt.numpy()[0] == 0
+
+
+def test_masks_and_non_finite_points():
+    rng = np.random.default_rng(8)
+    P = uniform(rng, 2000)
+    keep = rng.random(len(P)) < 0.5
+    bad = P.copy()
+    bad[:50] = np.nan  # non-finite points are dropped as well
+    keep_all = keep.copy()
+    keep_all[:50] = False
+    grid = HashGrid(point3f(bad), 0.1, active=mi.Bool(keep))
+    assert grid.n_points == keep_all.sum()
+    Q = queries(rng, P, 0.1)
+    w = rng.random(len(P)).astype(np.float32)
+    check_range(grid, P, Q, 0.05, w, active_pts=keep_all)
+    # Query mask: inactive lanes return init and count 0.
+    qmask = rng.random(len(Q)) < 0.5
+    acc, cnt = grid.range_query(point3f(Q), 0.05, lambda j, d2, m: mi.Float(1.0),
+                                mi.Float(0.25), active=mi.Bool(qmask))
+    full = grid.count(point3f(Q), 0.05).numpy()
+    np.testing.assert_array_equal(cnt.numpy(), np.where(qmask, full, 0))
+    np.testing.assert_array_equal(acc.numpy(), np.float32(0.25) + np.where(qmask, full, 0))
+    # Non-finite query points and negative / NaN per-query radii count as inactive.
+    Qn = Q.copy()
+    Qn[0] = np.inf
+    radii = np.full(len(Q), 0.05, np.float32)
+    radii[1], radii[2] = -1.0, np.nan
+    c = grid.count(point3f(Qn), mi.Float(radii)).numpy()
+    assert c[0] == 0 and c[1] == 0 and c[2] == 0
+    np.testing.assert_array_equal(c[3:], full[3:])
+
+
+def test_sorted_index_and_coherent_order():
+    rng = np.random.default_rng(9)
+    P = clustered(rng, 2000)
+    grid = HashGrid(point3f(P), 0.05)
+    Q = queries(rng, P, 0.05)
+    w = mi.Float(rng.random(len(P)).astype(np.float32))
+    ws = grid.permute(w)
+    q = point3f(Q)
+    a, c = grid.range_query(q, 0.025, lambda j, d2, m: dr.gather(mi.Float, w, j, m),
+                            mi.Float(0.0))
+    b, c2 = grid.range_query(q, 0.025, lambda j, d2, m: dr.gather(mi.Float, ws, j, m),
+                             mi.Float(0.0), sorted_index=True)
+    np.testing.assert_array_equal(c.numpy(), c2.numpy())
+    # Same points, same order of summation: bit-identical.
+    np.testing.assert_array_equal(a.numpy(), b.numpy())
+    perm = grid.coherent_order(q).numpy()
+    assert sorted(perm.tolist()) == list(range(len(Q)))
+
+
+def test_inside_an_outer_symbolic_loop():
+    # VCM merges at every camera vertex: range_query inside the caller's loop.
+    rng = np.random.default_rng(10)
+    P = uniform(rng, 1500)
+    grid = HashGrid(point3f(P), 0.1)
+    Q = queries(rng, P, 0.1, n=80)
+    q = point3f(Q)
+    n_q = len(Q)
+    W = mi.Float(rng.random(len(P)).astype(np.float32))
+
+    def body(i, total, tcnt):
+        r = 0.02 + mi.Float(i) * 0.01  # radius changes per outer iteration
+        acc, c = grid.range_query(q, r, lambda j, d2, m: dr.gather(mi.Float, W, j, m),
+                                  mi.Float(0.0))
+        return i + 1, total + acc, tcnt + c
+
+    i0 = dr.zeros(mi.UInt32, n_q)
+    _, total, tcnt = dr.while_loop((i0, dr.zeros(mi.Float, n_q), dr.zeros(mi.UInt32, n_q)),
+                                   lambda i, t, c: i < 3, body)
+    ref_t = np.zeros(n_q)
+    ref_c = np.zeros(n_q, np.int64)
+    for i in range(3):
+        r = float(np.float32(0.02) + np.float32(i) * np.float32(0.01))
+        acc, c = grid.range_query(q, r, lambda j, d2, m: dr.gather(mi.Float, W, j, m),
+                                  mi.Float(0.0))
+        ref_t += acc.numpy()
+        ref_c += c.numpy()
+    np.testing.assert_array_equal(tcnt.numpy(), ref_c)
+    np.testing.assert_allclose(total.numpy(), ref_t, rtol=1e-5, atol=1e-6)
+
+
+def test_changing_radius_or_grid_compiles_no_new_kernel():
+    rng = np.random.default_rng(12)
+    P = uniform(rng, 2000)
+    q = point3f(queries(rng, P, 0.1, n=50))
+    W = mi.Float(rng.random(len(P)).astype(np.float32))
+
+    def fn(j, d2, m):
+        return dr.gather(mi.Float, W, j, m)
+
+    def run(grid, r, k):
+        acc, cnt = grid.range_query(q, r, fn, mi.Float(0.0))
+        rk, kc = grid.knn(q, k, 2 * r)
+        dr.eval(acc, cnt, rk, kc, grid.count(q, r))
+
+    run(HashGrid(point3f(P), 0.1), 0.05, 5)
+    g2 = HashGrid(point3f(P[:1500] * 2.0), 0.3, table_size=4096)
+    with dr.scoped_set_flag(dr.JitFlag.KernelHistory):
+        dr.kernel_history_clear()
+        run(g2, 0.13, 7)  # other radius, k, cell size, table size, origin, point count
+        hist = dr.kernel_history([dr.KernelType.JIT])
+    assert hist, "kernel history captured nothing"
+    misses = [h for h in hist if not h.get("cache_hit", False)]
+    assert not misses, f"{len(misses)} of {len(hist)} kernels recompiled"
+
+
+def test_warns_when_cells_reach_position_precision():
+    P = point3f(np.random.default_rng(0).random((100, 3)) + 1e4)  # spacing ~1e-3
+    with pytest.warns(RuntimeWarning, match="spacing"):
+        HashGrid(P, 2e-3)
+
+
+def test_bad_input_raises():
+    P = point3f(np.random.default_rng(0).random((10, 3)))
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="cell_size"):
+            HashGrid(P, bad)
+    with pytest.raises(ValueError, match="table_size"):
+        HashGrid(P, 0.1, table_size=0)
+    with pytest.raises(ValueError, match="cell_size"):
+        HashGrid(point3f([[0, 0, 0], [1e6, 0, 0]]), 1e-4)  # 1e10 cells along x
+    grid = HashGrid(P, 0.1)
+    q = point3f([[0.5, 0.5, 0.5]])
+    for k in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="`k`"):
+            grid.knn(q, k, 0.1)
+    for r in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="radius"):
+            grid.count(q, r)
+        with pytest.raises(ValueError, match="r_max"):
+            grid.knn(q, 1, r)
+    with pytest.raises(ValueError, match="radius"):
+        grid.count(point3f(np.zeros((3, 3))), mi.Float([0.1, 0.2]))
+
+
+def test_mono_variant():
+    mi.set_variant("llvm_ad_mono")
+    rng = np.random.default_rng(13)
+    P = plane(rng, 1500)
+    grid = HashGrid(point3f(P), 0.1)
+    Q = queries(rng, P, 0.1, n=60)
+    check_range(grid, P, Q, 0.05, rng.random(len(P)).astype(np.float32))
+    check_knn(grid, P, Q, 20, 0.1)
