@@ -148,3 +148,15 @@ def test_caustic_under_glass_sphere_matches_reference():
     # The rest of the floor (diffuse light) agrees too.
     rest = floor & ~(lum > 1.2 * np.median(lum[floor]))
     assert abs(img[rest].mean() / ref[rest].mean() - 1) < 0.03
+
+
+@pytest.mark.parametrize("kernel", ["cone", "epanechnikov"])
+def test_kernels_are_normalised(kernel):
+    """Cone and Epanechnikov kernels give the box kernel's irradiance on a smooth field."""
+    scene = mi.load_dict(point_over_plane(10.0, 1.0, 0.5))
+    integ = {"type": "photonmapper", "final_gather": False, "global_photons": 1_000_000,
+             "lookup_size": 0, "global_lookup_radius": 0.002, "min_photons": 0}
+    box = render(scene, integ, spp=4)[4:12, 4:12].mean()
+    other = render(scene, {**integ, "kernel": kernel}, spp=4)[4:12, 4:12].mean()
+    # Same photons: the kernels differ only in how they weight them (noise ~0.3 % over 64 px).
+    assert abs(other / box - 1) < 0.02, (kernel, other, box)

@@ -147,3 +147,40 @@ def test_chunking_gives_the_same_photons():
     assert len(a) == len(b)
     ta, tb = a.total_flux(), b.total_flux()
     assert np.allclose(ta, tb, rtol=1e-5)
+
+
+@pytest.mark.parametrize("emitter", [
+    {"type": "point", "position": [0, 0, 1]},
+    {"type": "spot", "position": [0, 0, 2], "target": [0, 0, 0], "cutoff_angle": 30},
+    {"type": "directional", "direction": [0.2, 0.1, -1]},
+    {"type": "constant"},
+])
+def test_every_emitter_type_traces(emitter):
+    """Point, spot, directional and constant emitters give finite, positive photon flux."""
+    if emitter["type"] == "spot":
+        emitter = {"type": "spot", "cutoff_angle": 30, "to_world": mi.ScalarTransform4f().look_at(
+            emitter["position"], emitter["target"], [0, 1, 0])}
+    scene = mi.load_dict({"type": "scene", "light": emitter,
+                          "floor": {"type": "rectangle", "bsdf": diffuse([0.5] * 3)}})
+    powers = emitter_powers(scene)
+    assert powers.total > 0 and math.isfinite(powers.total)
+    pm = trace_photons(scene, 20_000, seed=2)
+    assert len(pm) > 0
+    f = np.array(pm.flux)
+    assert np.isfinite(f).all() and (f >= 0).all() and f.sum() > 0
+
+
+def test_memory_budget_is_a_clear_error():
+    scene = mi.load_dict(closed_sphere(0.9))
+    with pytest.raises(MemoryError, match="n_paths"):
+        trace_photons(scene, 50_000, memory_budget=1_000_000, chunk_size=10_000)
+
+
+def test_nothing_stored_is_a_warning(caplog):
+    scene = mi.load_dict({
+        "type": "scene",
+        "light": {"type": "point", "position": [0, 0, 0.2]},
+        "sphere": {"type": "sphere", "radius": 1.0, "bsdf": {"type": "conductor"}},
+    })
+    pm = trace_photons(scene, 1000)
+    assert len(pm) == 0 and "stored no photon" in caplog.text

@@ -139,6 +139,9 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
         log.warning("pmint: %d photon paths reached the safety cap of %d bounces",
                     n_capped, SAFETY_MAX_DEPTH)
     if not parts:
+        log.warning("pmint: %d photon paths stored no photon: no path reached a non-delta "
+                    "surface (a scene of only mirrors and glass, or lights facing nothing)",
+                    n_paths)
         pm = empty_map(n_paths, emitted)
     else:
         cols = list(zip(*parts))
