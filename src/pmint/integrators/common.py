@@ -27,6 +27,14 @@ class RNG:
         self.pcg = mi.PCG32(n, initstate=dr.opaque(mi.UInt64, seed_hash(seed, 1) << 16 | 0x9B),
                             initseq=dr.opaque(mi.UInt64, seed_hash(seed, 2)))
 
+    def take(self, idx) -> "RNG":
+        """The streams of lanes ``idx`` (for compacted wavefronts)."""
+        out = RNG.__new__(RNG)
+        out.pcg = mi.PCG32(self.pcg)
+        out.pcg.state = dr.gather(mi.UInt64, self.pcg.state, idx)
+        out.pcg.inc = dr.gather(mi.UInt64, self.pcg.inc, idx)
+        return out
+
     def next_1d(self, active=True):
         return self.pcg.next_float32()
 

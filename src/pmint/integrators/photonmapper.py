@@ -236,38 +236,59 @@ class PhotonMapper(mi.SamplingIntegrator):
         sampler, ray, beta, pos = film.camera_rays(seed, index, count)
         n = dr.width(pos)
         L = dr.zeros(mi.Spectrum, n)
-        active = dr.full(mi.Bool, True, n)
-        ctx_delta = delta_context()
         rng = RNG(n, seed_hash(seed, index, 0x5A))
-        for depth in range(self.max_specular_depth + 1):
-            si = scene.ray_intersect(ray, active)
-            # ---------------- emission seen directly or through delta lobes ----------------
+
+        def emitted(depth, si, beta, lanes):
+            # Emission seen directly or through delta lobes (E S* L paths).
             if depth > 0 or not self.hide_emitters:
-                L += dr.select(active, beta * si.emitter(scene).eval(si, active), 0.0)
-            active &= si.is_valid()
+                dr.scatter_add(L, beta * si.emitter(scene).eval(si), lanes)
+
+        def shade(depth, si, beta, lanes):
+            # f_r,D part: direct light, caustics, final gathering.
+            Lv = self.shade(scene, maps, si, seed_hash(seed, index, depth))
+            dr.scatter_add(L, beta * Lv, lanes)
+
+        self.walk_delta_chain(scene, ray, beta, dr.arange(mi.UInt32, n), rng, emitted, shade)
+        dr.eval(L)
+        return L, pos
+
+    def walk_delta_chain(self, scene, ray, beta, lanes, rng, on_hit, on_smooth, si=None,
+                         max_depth=None):
+        """Follow rays through delta lobes (f_r,S: recursion), up to max_specular_depth.
+
+        At every vertex ``on_hit(depth, si, beta, lanes)`` sees the hit (valid or not);
+        at non-delta vertices ``on_smooth(depth, si, beta, lanes)`` gets a compact batch.
+        The wavefront is compacted at every bounce, so the few lanes that continue
+        through glass and mirrors cost only themselves. ``si``: the first hit, if known.
+        """
+        ctx_delta = delta_context()
+        max_depth = self.max_specular_depth if max_depth is None else max_depth
+        for depth in range(max_depth + 1):
+            if si is None or depth > 0:
+                si = scene.ray_intersect(ray)
+            on_hit(depth, si, beta, lanes)
+            valid = si.is_valid()
             bsdf = si.bsdf(ray)
             flags = bsdf.flags()
-            # ---------------- f_r,D part: direct, caustics, final gathering ----------------
-            smooth = active & mi.has_flag(flags, mi.BSDFFlags.Smooth)
+            smooth = valid & mi.has_flag(flags, mi.BSDFFlags.Smooth)
+            delta = valid & mi.has_flag(flags, mi.BSDFFlags.Delta)
+            dr.eval(si, smooth, delta)
             idx = dr.compress(smooth)
             if dr.width(idx):
-                si_v = dr.gather(mi.SurfaceInteraction3f, si, idx)
-                b_v = dr.gather(mi.Spectrum, beta, idx)
-                Lv = self.shade(scene, maps, si_v, seed_hash(seed, index, depth))
-                dr.scatter_add(L, b_v * Lv, idx)
-                dr.eval(L)
-            # ---------------- f_r,S part: recursion through delta lobes ----------------
-            if depth == self.max_specular_depth:
+                on_smooth(depth, dr.gather(mi.SurfaceInteraction3f, si, idx),
+                          dr.gather(mi.Spectrum, beta, idx), dr.gather(mi.UInt32, lanes, idx))
+            if depth == max_depth:
                 break
-            delta = active & mi.has_flag(flags, mi.BSDFFlags.Delta)
             bs, w = bsdf.sample(ctx_delta, si, rng.next_1d(), rng.next_2d(), delta)
             beta = beta * w
-            active = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
+            alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
             ray = si.spawn_ray(si.to_world(bs.wo))
-            dr.eval(L, beta, active, ray)
-            if not dr.any(active):
+            dr.eval(alive, beta, ray, rng.pcg.state)
+            keep = dr.compress(alive)
+            if dr.width(keep) == 0:
                 break
-        return L * 1.0, pos
+            g = lambda x: dr.gather(type(x), x, keep)
+            ray, beta, lanes, rng = g(ray), g(beta), g(lanes), rng.take(keep)
 
     def estimate(self, maps, which, si, active=True, gather=False):
         """Radiance estimate of map ``which`` ('global' or 'caustic') at si (f_r,D part).
@@ -305,8 +326,12 @@ class PhotonMapper(mi.SamplingIntegrator):
         L, found = cached_radiance(cache, si, si.bsdf(), active & ~glossy)
         direct = active & ~found   # glossy lobes, or no cached point near
         dr.eval(L, direct)
-        if dr.any(direct):
-            L += self.estimate(maps, "global", si, direct, gather=True)
+        idx = dr.compress(direct)
+        if dr.width(idx):
+            si_d = dr.gather(mi.SurfaceInteraction3f, si, idx)
+            L_d = self.estimate(maps, "global", si_d, True, gather=True)
+            dr.scatter_add(L, L_d, idx)
+            dr.eval(L)
         return L
 
     def shade(self, scene, maps, si, seed):
@@ -373,31 +398,37 @@ class PhotonMapper(mi.SamplingIntegrator):
         return out
 
     def gather(self, scene, maps, si, ray, active, rng):
-        """Outgoing radiance at a final-gather hit: global map, through delta chains."""
-        out = dr.zeros(mi.Spectrum, dr.width(si.p))
-        beta = dr.full(mi.Spectrum, 1.0, dr.width(si.p))
-        ctx_delta = delta_context()
+        """Outgoing radiance at final-gather hits ``si``: global map, through delta chains."""
+        bsdf = si.bsdf(ray)
+        flags = bsdf.flags()
+        dr.eval(si, flags)
+        out = self.gather_estimate(maps, si, flags, active & mi.has_flag(flags, mi.BSDFFlags.Smooth))
+        delta = active & mi.has_flag(flags, mi.BSDFFlags.Delta)
+        if self.max_specular_depth == 0 or not dr.any(delta):
+            return out
+        # Delta lobes at the first hit: follow the chain (compacted) and add what it finds.
+        bs, w = bsdf.sample(delta_context(), si, rng.next_1d(), rng.next_2d(), delta)
+        alive = delta & (bs.pdf > 0) & (dr.max(w, axis=0) > 0)
+        next_ray = si.spawn_ray(si.to_world(bs.wo))
+        dr.eval(out, alive, w, next_ray, rng.pcg.state)
+        idx = dr.compress(alive)
+        if dr.width(idx) == 0:
+            return out
         # After a delta chain, emission is L S+ D light, which the caustic map holds.
         count_emission = maps.get("caustic_map") is None
-        for depth in range(self.max_specular_depth + 1):
-            if depth > 0:
-                si = scene.ray_intersect(ray, active)
-                if count_emission:
-                    out += dr.select(active, beta * si.emitter(scene).eval(si, active), 0.0)
-                active &= si.is_valid()
-            bsdf = si.bsdf(ray)
-            flags = bsdf.flags()
-            smooth = active & mi.has_flag(flags, mi.BSDFFlags.Smooth)
-            out += dr.select(smooth, beta * self.gather_estimate(maps, si, flags, smooth), 0.0)
-            if depth == self.max_specular_depth:
-                break
-            delta = active & mi.has_flag(flags, mi.BSDFFlags.Delta)
-            if not dr.any(delta):
-                break
-            bs, w = bsdf.sample(ctx_delta, si, rng.next_1d(), rng.next_2d(), delta)
-            beta = beta * w
-            active = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
-            ray = si.spawn_ray(si.to_world(bs.wo))
+
+        def emitted(depth, si_d, beta, lanes):
+            if count_emission:
+                dr.scatter_add(out, beta * si_d.emitter(scene).eval(si_d), lanes)
+
+        def smooth(depth, si_d, beta, lanes):
+            flags_d = si_d.bsdf().flags()
+            dr.scatter_add(out, beta * self.gather_estimate(maps, si_d, flags_d, True), lanes)
+
+        g = lambda x: dr.gather(type(x), x, idx)
+        self.walk_delta_chain(scene, g(next_ray), g(w), idx, rng.take(idx), emitted, smooth,
+                              max_depth=self.max_specular_depth - 1)
+        dr.eval(out)
         return out
 
     def to_string(self):
