@@ -29,7 +29,7 @@ from .common import RNG, Film, begin_render, mis_power, seed_hash
 log = logging.getLogger("pmint")
 
 #: Lanes per batch of shading work (vertices x samples); bounds memory, keeps cores busy.
-MAX_LANES = 1 << 20
+MAX_LANES = 1 << 22
 
 
 class PhotonMapper(mi.SamplingIntegrator):
