@@ -32,6 +32,21 @@ log = logging.getLogger("pmint")
 MAX_LANES = 1 << 22
 
 
+def replicate(si, count: int, seed: int):
+    """``count`` lanes per vertex (samples of one vertex run in one batch): (si, owner, rng)."""
+    n = dr.width(si.p)
+    owner = dr.arange(mi.UInt32, n * count) // count
+    return dr.gather(mi.SurfaceInteraction3f, si, owner), owner, RNG(n * count, seed)
+
+
+def average(values, owner, n: int, count: int):
+    """Mean of each vertex's ``count`` sample values (inverse of :func:`replicate`)."""
+    out = dr.zeros(mi.Spectrum, n)
+    dr.scatter_add(out, values / count, owner)
+    dr.eval(out)
+    return out
+
+
 class PhotonMapper(mi.SamplingIntegrator):
     r"""
     .. _integrator-photonmapper:
@@ -360,19 +375,13 @@ class PhotonMapper(mi.SamplingIntegrator):
         n = dr.width(si.p)
         if Nd == 0:
             return dr.zeros(mi.Spectrum, n)
-        owner = dr.arange(mi.UInt32, n * Nd) // Nd
-        si = dr.gather(mi.SurfaceInteraction3f, si, owner)
+        si, owner, rng = replicate(si, Nd, seed)
         bsdf = si.bsdf()
-        rng = RNG(n * Nd, seed)
         ds, em_w = scene.sample_emitter_direction(si, rng.next_2d(), True)
         wo = si.to_local(ds.d)
         f, pdf_b = bsdf.eval_pdf(smooth_context(), si, wo, ds.pdf > 0)
         mis = dr.select(ds.delta, 1.0, mis_power(Nd, ds.pdf, Ng, pdf_b))
-        L = dr.select(ds.pdf > 0, f * em_w * mis, 0.0)
-        out = dr.zeros(mi.Spectrum, n)
-        dr.scatter_add(out, L / Nd, owner)
-        dr.eval(out)
-        return out
+        return average(dr.select(ds.pdf > 0, f * em_w * mis, 0.0), owner, n, Nd)
 
     def final_gathering(self, scene, maps, si, seed):
         """BSDF-sampled rays: emitter hits are direct light (MIS), other hits the global map."""
@@ -380,9 +389,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         n = dr.width(si.p)
         if Ng == 0:
             return dr.zeros(mi.Spectrum, n)
-        owner = dr.arange(mi.UInt32, n * Ng) // Ng
-        si = dr.gather(mi.SurfaceInteraction3f, si, owner)
-        rng = RNG(n * Ng, seed)
+        si, owner, rng = replicate(si, Ng, seed)
         bs, w = si.bsdf().sample(smooth_context(), si, rng.next_1d(), rng.next_2d())
         ok = (bs.pdf > 0) & (dr.max(w, axis=0) > 0)
         ray = si.spawn_ray(si.to_world(bs.wo))
@@ -392,10 +399,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         mis = mis_power(Ng, bs.pdf, Nd, pdf_e)
         L = dr.select(ok, w * si_y.emitter(scene).eval(si_y, ok) * mis, 0.0)
         L += w * self.gather(scene, maps, si_y, ray, ok & si_y.is_valid(), rng)
-        out = dr.zeros(mi.Spectrum, n)
-        dr.scatter_add(out, L / Ng, owner)
-        dr.eval(out)
-        return out
+        return average(L, owner, n, Ng)
 
     def gather(self, scene, maps, si, ray, active, rng):
         """Outgoing radiance at final-gather hits ``si``: global map, through delta chains."""
