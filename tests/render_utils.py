@@ -1,5 +1,4 @@
 """Helpers for integrator tests: rendering scenes from scenes/, surface regions, footprints."""
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 

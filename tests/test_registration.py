@@ -4,7 +4,6 @@ import subprocess
 import sys
 
 import mitsuba as mi
-import numpy as np
 import pytest
 
 import pmint

@@ -1,7 +1,6 @@
 """Machinery shared by pmint's integrators: film and camera rays, RNG, specular chains."""
 from __future__ import annotations
 
-import math
 import time
 
 import drjit as dr

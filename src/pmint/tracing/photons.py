@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import drjit as dr
 import mitsuba as mi
 
-from ..util import concat, max_channel
+from ..util import concat
 from .emission import EmitterPowers, emitter_powers, sample_emission
 
 log = logging.getLogger("pmint")
