@@ -160,3 +160,24 @@ def test_kernels_are_normalised(kernel):
     other = render(scene, {**integ, "kernel": kernel}, spp=4)[4:12, 4:12].mean()
     # Same photons: the kernels differ only in how they weight them (noise ~0.3 % over 64 px).
     assert abs(other / box - 1) < 0.02, (kernel, other, box)
+
+
+def test_constant_environment_over_plane():
+    """A diffuse plane (ρ = 0.5) under a constant sky of radiance 1 reflects exactly ρ·1.
+
+    Direct light by emitter and BSDF sampling (MIS); the plane sees nothing else, so the
+    image mean is 0.5 up to MC noise (< 0.5 % for 256 px x 16 spp x 4 samples).
+    """
+    scene = mi.load_dict({
+        "type": "scene",
+        "env": {"type": "constant", "radiance": {"type": "rgb", "value": [1.0] * 3}},
+        "plane": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale([5, 5, 1]),
+                  "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.5] * 3}}},
+        "sensor": {"type": "perspective", "fov": 30,
+                   "to_world": mi.ScalarTransform4f().look_at([0, 0, 3], [0, 0, 0], [0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}}},
+    })
+    img = render(scene, {"type": "photonmapper", "global_photons": 100_000,
+                         "direct_samples": 2, "glossy_samples": 2}, spp=16)
+    assert np.isfinite(img).all()
+    assert abs(img.mean() / 0.5 - 1) < 0.02, img.mean()
