@@ -16,6 +16,8 @@ from .variants import why_unsupported
 #: plugin name -> (module under pmint.integrators, class name)
 PLUGINS = {
     "photonmapper": ("photonmapper", "PhotonMapper"),
+    "sppm": ("sppm", "SPPM"),
+    "ppm": ("sppm", "PPM"),
 }
 NAMES = tuple(PLUGINS)
 

@@ -6,16 +6,26 @@ import mitsuba as mi
 
 
 def concat(arrays: list):
-    """Concatenate dynamic arrays of one type, including static-of-dynamic ones (Point3f, Color3f)."""
+    """Concatenate dynamic arrays of one type, including static-of-dynamic ones (Point3f, Color3f).
+
+    Scatters at opaque offsets: ``dr.concat`` bakes each part's offset into its kernel,
+    so a photon pass with a different number of records per bounce compiled new kernels
+    every pass.
+    """
     if not arrays:
         raise ValueError("concat: nothing to concatenate")
-    first = arrays[0]
     if len(arrays) == 1:
-        return first
-    tp = type(first)
-    if dr.depth_v(tp) > 1:
-        return tp(*[concat([a[i] for a in arrays]) for i in range(dr.size_v(tp))])
-    return dr.concat(list(arrays))
+        return arrays[0]
+    tp = type(arrays[0])
+    out = dr.empty(tp, sum(dr.width(a) for a in arrays))
+    at = 0
+    for a in arrays:
+        w = dr.width(a)
+        if w:
+            dr.scatter(out, a, dr.arange(mi.UInt32, w) + dr.opaque(mi.UInt32, at))
+        at += w
+    dr.eval(out)
+    return out
 
 
 def gather(tp, source, index, active=True):

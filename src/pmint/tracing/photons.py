@@ -178,9 +178,16 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
     while True:
         # ----------------------- compact the wavefront -----------------------
         idx = dr.compress(alive)
-        if dr.width(idx) == 0:
+        live = dr.width(idx)
+        if live == 0:
             break
-        rays += dr.width(idx)
+        rays += live
+        if live == 1:
+            # A width-1 wavefront would compile a broadcast variant of every kernel: pad it
+            # with a dead copy of the lane (masked out of storing and scattering below).
+            i = int(idx[0])
+            idx = mi.UInt32([i, i])   # built on the host: no kernel of its own
+        pad = dr.arange(mi.UInt32, dr.width(idx)) >= dr.opaque(mi.UInt32, live)
         g = lambda x: dr.gather(type(x), x, idx)
         ray, flux, depth, specular, bent = g(ray), g(flux), g(depth), g(specular), g(bent)
         rng_state, rng_inc = g(rng.state), g(rng.inc)
@@ -189,7 +196,7 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
 
         # ----------------------- intersect: what to store -----------------------
         si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=False)
-        hit = si.is_valid()
+        hit = si.is_valid() & ~pad
         bsdf = si.bsdf(ray)
         smooth = mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
         caustic = specular & bent   # L S+ so far: a caustic photon

@@ -1,0 +1,699 @@
+"""Progressive photon mapping: SPPM, PPM and the global-radius variant.
+
+Photon mapping is biased; progressive photon mapping makes it consistent: "in each
+iteration reduce the photon search radius such that total bias and total variance go
+to zero" (seed document, "Progressive photon mapping"). One core serves three
+algorithms, chosen by two switches:
+
+    sppm, radius_mode=per_pixel   Hachisuka & Jensen 2009 (stochastic PPM): a new camera
+                                  pass every iteration, per-pixel statistics N, R, τ
+    ppm,  radius_mode=per_pixel   Hachisuka et al. 2008: the same statistics for visible
+                                  points of one fixed eye pass
+    either, radius_mode=global    Knaus & Zwicker 2011: one radius per iteration from a
+                                  schedule, iterations independent, image = their average
+
+Each iteration (the stage names of the papers):
+
+1. Generate visible points: one camera ray per pixel, followed through delta lobes
+   (up to ``max_specular_depth``) to the first vertex with a non-delta lobe. (With
+   ``camera_samples`` K > 1, K rays per pixel estimate the emission and direct light, and
+   the first one's vertex is the visible point: an extension, not in the papers.)
+2. Direct illumination at the visible points (emitter sampling with BSDF-sampling MIS,
+   plus emission seen through the delta chain), averaged over iterations. With
+   ``direct=photons`` the photons carry direct light too.
+3. Trace photons and accumulate, per visible point x with throughput β:
+       Φ = β Σ_p f_r(x, ω_p, ω_o) Φ_p,  M = number of photons p within R of x
+   (photons from the other side of the surface are skipped, as in the estimators).
+4. Update pixel values from this pass's photons (per-pixel mode: the radius reduction and
+   flux correction of Hachisuka et al. 2008, kept by H&J 2009; pbrt-v4's "update pixel
+   values"):
+       N ← N + αM,  R ← R sqrt((N + αM)/(N + M)),  τ ← (τ + Φ) R_new²/R_old²
+   and the pixel is  L = L_direct / n + τ / (n π R²)  after n iterations (photon flux
+   is already divided by the photon paths of one iteration).
+   In global mode iteration i (1-based) uses r_i² = r_1² ∏_{k<i} (k + α')/(k + 1)
+   (K&Z 2011's radius sequence) and contributes  x_i = L_direct,i + Φ_i / (π r_i²)  to
+   self-contained sums (Σx, Σx², count) that runs on other processes can merge.
+
+Paths are partitioned so that nothing is counted twice: camera→S*→emitter by the camera
+pass; camera→S*→x→emitter by emitter sampling (``direct=emitter``; photons of depth 1 are
+then left out) or by photons; everything longer by photons.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ..estimators import delta_context, smooth_context
+from ..params import Params
+from ..scene_info import scene_features
+from ..search.grid import HashGrid
+from ..tracing import photons as _photons
+from ..tracing.emission import emitter_powers
+from ..tracing.photons import PhotonMap, trace_photons
+from .common import RNG, Film, begin_render, mis_power, seed_hash
+
+log = logging.getLogger("pmint")
+
+RADIUS_MODES = ("per_pixel", "global")
+DIRECT_MODES = ("emitter", "photons")
+#: Automatic initial radius: a disk holding this many photon paths' records per iteration
+#: where photons land uniformly on the non-delta surfaces (see ``auto_radius``).
+AUTO_RADIUS_PATHS = 16.0
+#: ... but at most this fraction of the scene's bounding-sphere radius.
+AUTO_RADIUS_MAX = 0.05
+
+# Seed keys of the random streams of one iteration (seed_hash(seed, iteration, key)).
+_KEY_PHOTONS, _KEY_DIRECT = 0x9407, 0xD1EC
+
+
+def auto_radius(scene: mi.Scene, photon_count: int) -> float:
+    """Initial radius when ``initial_radius`` is 0, from the scene size and photon count.
+
+    r_0 = sqrt(K A / (π N)) with A the area of the shapes with a non-delta BSDF, N the photon
+    paths of one iteration and K = AUTO_RADIUS_PATHS: a disk of radius r_0 receives about K
+    first photon hits per iteration where the photons are spread evenly (more with the
+    bounces), capped at AUTO_RADIUS_MAX times the bounding-sphere radius. It depends on
+    the scene and the parameters only, so independent runs of the global mode agree on it.
+    """
+    feat = scene_features(scene)
+    cap = AUTO_RADIUS_MAX * feat.radius
+    if feat.smooth_area <= 0:
+        return cap
+    return min(cap, math.sqrt(AUTO_RADIUS_PATHS * feat.smooth_area / (math.pi * photon_count)))
+
+
+def global_radius(r1: float, alpha: float, iteration: int) -> float:
+    """Knaus & Zwicker's radius of iteration ``iteration`` (1-based):
+
+        r_i² = r_1² ∏_{k=1}^{i-1} (k + α)/(k + 1) = r_1² Γ(i + α) / (Γ(1 + α) Γ(i + 1))
+    """
+    lg = math.lgamma(iteration + alpha) - math.lgamma(1.0 + alpha) - math.lgamma(iteration + 1.0)
+    return r1 * math.exp(0.5 * lg)
+
+
+# ---------------------------------------------------------------------- photon pass
+
+def trace_photon_pass(scene, n_paths: int, seed: int, max_depth: int, rr_depth: int,
+                      powers) -> PhotonMap:
+    """One iteration's photons (:func:`pmint.tracing.photons.trace_photons`)."""
+    return trace_photons(scene, n_paths, seed=seed, max_depth=max_depth, rr_depth=rr_depth,
+                         powers=powers)
+
+
+# ---------------------------------------------------------------------- visible points
+
+@dataclass
+class VisiblePoints:
+    """Per pixel: the first non-delta camera vertex of one camera pass."""
+    si: mi.SurfaceInteraction3f   # the vertex (valid where ``found``)
+    beta: mi.Spectrum             # camera throughput up to it (includes the sensor weight)
+    found: mi.Bool                # the pixel's path reached a non-delta vertex
+    depth: mi.UInt32              # path segments from the camera to it (1: seen directly)
+    emitted: mi.Spectrum          # emission seen along the delta chain (camera→S*→emitter)
+
+    def take(self, idx) -> VisiblePoints:
+        g = lambda x: dr.gather(type(x), x, idx)
+        return VisiblePoints(g(self.si), g(self.beta), g(self.found), g(self.depth),
+                             g(self.emitted))
+
+
+def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_depth: int,
+                         max_specular_depth: int, hide_emitters: bool,
+                         spp: int = 1) -> VisiblePoints:
+    """``spp`` camera rays per pixel (pixel-major lanes), followed through delta lobes to a
+    non-delta vertex.
+
+    A vertex with both lobes (e.g. ``plastic``) becomes the visible point or is passed
+    through its delta lobe with probability 1/2 each (weight 2): SPPM keeps one visible
+    point per pixel and iteration.
+    """
+    _, ray, beta, _ = film.camera_rays(seed, pass_index, spp)
+    n = film.n_pixels * spp
+    rng = RNG(n, seed_hash(seed, pass_index, 0x5A))
+    ctx = delta_context()
+    emitted = dr.zeros(mi.Spectrum, n)
+    active = dr.full(mi.Bool, True, n)
+    vp_si = dr.zeros(mi.SurfaceInteraction3f, n)
+    vp_beta = dr.zeros(mi.Spectrum, n)
+    vp_depth = dr.zeros(mi.UInt32, n)
+    found = dr.zeros(mi.Bool, n)
+    for bounce in range(max_specular_depth + 1):
+        segments = bounce + 1
+        if max_depth != -1 and segments > max_depth:
+            break
+        # Opaque: every bounce after the first runs the same kernel, however deep a pass goes.
+        seg = dr.opaque(mi.UInt32, segments)
+        si = scene.ray_intersect(ray, active)
+        # ---------------------- Emission seen through the delta chain ----------------------
+        if bounce > 0 or not hide_emitters:
+            emitted += dr.select(active, beta * si.emitter(scene).eval(si, active), 0.0)
+        active &= si.is_valid()
+        bsdf = si.bsdf(ray)
+        flags = bsdf.flags()
+        smooth = active & mi.has_flag(flags, mi.BSDFFlags.Smooth)
+        delta = active & mi.has_flag(flags, mi.BSDFFlags.Delta)
+        both = smooth & delta
+        stop = smooth & (~delta | (rng.next_1d() < 0.5))
+        w_both = dr.select(both, 2.0, 1.0)
+        # ---------------------- Store the visible point ----------------------
+        vp_si = dr.select(stop, si, vp_si)
+        vp_beta = dr.select(stop, beta * w_both, vp_beta)
+        vp_depth = dr.select(stop, seg, vp_depth)
+        found |= stop
+        # ---------------------- Continue through the delta lobe ----------------------
+        go = delta & ~stop
+        bs, w = bsdf.sample(ctx, si, rng.next_1d(), rng.next_2d(), go)
+        beta = beta * w * w_both
+        active = go & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
+        ray = si.spawn_ray(si.to_world(bs.wo))
+        dr.eval(emitted, beta, active, ray, vp_si, vp_beta, vp_depth, found, rng.pcg)
+        if bounce == max_specular_depth or not dr.any(active):
+            break
+    return VisiblePoints(vp_si, vp_beta, found, vp_depth, emitted)
+
+
+def direct_at(scene, vp: VisiblePoints, seed: int, max_depth: int) -> mi.Spectrum:
+    """β · (direct light at the visible points): one emitter and one BSDF sample, power
+    heuristic (as the photonmapper's direct term with one sample each)."""
+    n = dr.width(vp.found)
+    active = mi.Bool(vp.found)
+    if max_depth != -1:
+        active &= vp.depth + 1 <= dr.opaque(mi.UInt32, max_depth)
+    si = vp.si
+    bsdf = si.bsdf()
+    ctx = smooth_context()
+    rng = RNG(n, seed)
+    # ---------------------- Emitter sampling ----------------------
+    ds, em_w = scene.sample_emitter_direction(si, rng.next_2d(), True, active)
+    ok = active & (ds.pdf > 0)
+    f, pdf_b = bsdf.eval_pdf(ctx, si, si.to_local(ds.d), ok)
+    mis = dr.select(ds.delta, 1.0, mis_power(1, ds.pdf, 1, pdf_b))
+    L = dr.select(ok, f * em_w * mis, 0.0)
+    # ---------------------- BSDF sampling ----------------------
+    bs, w = bsdf.sample(ctx, si, rng.next_1d(), rng.next_2d(), active)
+    ok = active & (bs.pdf > 0) & (dr.max(w, axis=0) > 0)
+    si_y = scene.ray_intersect(si.spawn_ray(si.to_world(bs.wo)), ok)
+    ds_y = mi.DirectionSample3f(scene, si_y, si)
+    pdf_e = scene.pdf_emitter_direction(si, ds_y, ok)
+    L += dr.select(ok, w * si_y.emitter(scene).eval(si_y, ok) * mis_power(1, bs.pdf, 1, pdf_e), 0.0)
+    L = vp.beta * L
+    # A visible point on an emitter's own surface samples that emitter at distance 0 (inf
+    # pdf, 0·inf = NaN); one NaN would poison the pixel's running sum for good.
+    return dr.select(dr.all(dr.isfinite(L), axis=0), L, 0.0)
+
+
+def gather_photons(photons, grid: HashGrid | None, vp: VisiblePoints, radius,
+                   max_depth: int):
+    """(Φ, M) at the visible points: Φ = β Σ f_r Φ_p over the photons within ``radius``
+    (per-pixel mi.Float or one opaque value), M their number.
+
+    Like :func:`pmint.estimators.photon_radiance` (non-delta lobes, photons from the other
+    side skipped) but unnormalised, counting only the photons used, and keeping paths
+    within ``max_depth`` segments: a photon of depth d at a visible point d_c segments from
+    the camera makes a path of d_c + d segments (Mitsuba's max_depth).
+    """
+    n = dr.width(vp.found)
+    if grid is None or grid.n_points == 0:
+        return dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
+    si = vp.si
+    bsdf = si.bsdf()
+    ctx = smooth_context()
+    view_side = dr.sign(dr.dot(si.to_world(si.wi), si.n))
+    limit = None if max_depth == -1 else dr.opaque(mi.UInt32, max_depth) - vp.depth
+
+    def contribution(j, d2, mask):
+        wi = dr.gather(mi.Vector3f, photons.wi, j, mask)
+        flux = dr.gather(mi.Spectrum, photons.flux, j, mask)
+        ok = mask & (dr.dot(wi, si.n) * view_side > 0)
+        if limit is not None:
+            ok &= dr.gather(mi.UInt32, photons.depth, j, mask) <= limit
+        wo = si.to_local(wi)
+        # BSDF.eval returns f·|cos θ_o|; the density estimate needs f alone.
+        f = bsdf.eval(ctx, si, wo, ok) / dr.maximum(dr.abs(mi.Frame3f.cos_theta(wo)), 1e-6)
+        return dr.select(ok, f * flux, 0.0), dr.select(ok, 1.0, 0.0)
+
+    (phi, M), _ = grid.range_query(si.p, radius, contribution,
+                                   (mi.Spectrum(0.0), mi.Float(0.0)), vp.found)
+    return vp.beta * phi, M
+
+
+# ---------------------------------------------------------------------- per-pixel statistics
+
+@dataclass
+class PixelState:
+    """SPPM's per-pixel statistics (Hachisuka & Jensen 2009), carried across iterations."""
+    N: mi.Float          # accumulated photon count (after the α reduction)
+    R: mi.Float          # search radius
+    tau: mi.Spectrum     # accumulated flux Σ β f_r Φ_p, rescaled with the radius
+    direct: mi.Spectrum  # Σ over iterations of the direct light and the chain's emission
+
+    @staticmethod
+    def new(n: int, radius: float) -> PixelState:
+        s = PixelState(dr.zeros(mi.Float, n), dr.full(mi.Float, radius, n),
+                       dr.zeros(mi.Spectrum, n), dr.zeros(mi.Spectrum, n))
+        s._opaque()
+        return s
+
+    def update(self, direct, phi, M, alpha: float) -> None:
+        """The papers' rule, in this one place (pbrt-v4 updates the same way):
+
+            N ← N + αM,  R ← R sqrt((N + αM)/(N + M)),  τ ← (τ + Φ)·R_new²/R_old²
+
+        ``ratio`` = R_new²/R_old² ≤ 1 (1 where M = 0, then Φ = 0 too): R never grows.
+        """
+        has = M > 0
+        N_new = self.N + alpha * M
+        ratio = dr.select(has, N_new / dr.maximum(self.N + M, 1e-30), 1.0)
+        self.R = self.R * dr.minimum(dr.sqrt(ratio), 1.0)
+        self.tau = (self.tau + phi) * ratio
+        self.N = N_new
+        self.direct = self.direct + direct
+        self._opaque()
+
+    def radiance(self, iterations: int) -> mi.Spectrum:
+        """L = direct / n + τ / (n π R²) after n iterations."""
+        n = dr.opaque(mi.Float, float(iterations))
+        photon = self.tau / dr.maximum(n * dr.pi * dr.square(self.R), 1e-30)
+        return self.direct / n + dr.select(self.R > 0, photon, 0.0)
+
+    def _opaque(self):
+        # Evaluated, non-literal state: the next iteration's kernels are the same.
+        dr.make_opaque(self.N, self.R, self.tau, self.direct)
+
+
+# ---------------------------------------------------------------------- mergeable results
+
+@dataclass
+class Partial:
+    """Self-contained result of global-radius iterations (Knaus & Zwicker 2011).
+
+    Iterations are independent given their index, so results of runs over disjoint
+    iteration ranges (other processes, machines) merge by adding: :func:`merge_partials`.
+    Arrays are float64 numpy, H x W x C (C spectral channels: 3 in RGB, 1 in mono).
+    """
+    sum: np.ndarray        # Σ_i x_i per pixel and channel
+    sum_sq: np.ndarray     # Σ_i x_i²
+    count: int             # iterations
+    ranges: list = field(default_factory=list)   # (seed, first iteration, iterations) merged
+    settings: dict = field(default_factory=dict)  # what must agree for a merge
+
+    def mean(self) -> np.ndarray:
+        """The image: the average of the iterations' estimates."""
+        return self.sum / max(self.count, 1)
+
+    def variance(self) -> np.ndarray:
+        """Estimated variance of :meth:`mean` per value: s² / n with s² the sample variance
+        of the iterations (inf for fewer than 2). The iterations' radii differ, so their
+        expectations do too and s² also holds that spread: too large on average, not too
+        small. Bias is not included."""
+        n = self.count
+        if n < 2:
+            return np.full_like(self.sum, np.inf)
+        s2 = np.maximum(self.sum_sq - self.sum * self.sum / n, 0.0) / (n - 1)
+        return s2 / n
+
+
+def merge_partials(parts) -> Partial:
+    """Merge :class:`Partial` results of global-radius runs: sums, sums of squares and
+    counts add. Raises ValueError when settings or image shapes differ, or when two parts
+    share a (seed, iteration): those are the same samples, not independent ones."""
+    parts = list(parts)
+    if not parts:
+        raise ValueError("merge_partials(): nothing to merge")
+    first = parts[0]
+    seen = set()
+    for p in parts:
+        if p.settings != first.settings:
+            diff = {k: (first.settings.get(k), p.settings.get(k))
+                    for k in set(first.settings) | set(p.settings)
+                    if first.settings.get(k) != p.settings.get(k)}
+            raise ValueError(f"merge_partials(): settings differ: {diff}")
+        if p.sum.shape != first.sum.shape:
+            raise ValueError(f"merge_partials(): image shapes differ: {p.sum.shape} vs {first.sum.shape}")
+        for seed, start, count in p.ranges:
+            for it in (range(start, start + count)):
+                if (seed, it) in seen:
+                    raise ValueError(f"merge_partials(): iteration {it} of seed {seed} appears "
+                                     "twice (identical samples)")
+                seen.add((seed, it))
+    return Partial(sum(p.sum for p in parts), sum(p.sum_sq for p in parts),
+                   sum(p.count for p in parts), [r for p in parts for r in p.ranges],
+                   dict(first.settings))
+
+
+# ---------------------------------------------------------------------- the integrators
+
+class _ProgressivePhotonMapper(mi.SamplingIntegrator):
+    #: True for PPM: the visible points of one fixed eye pass serve every iteration.
+    FIXED_EYE_PASS = False
+    NAME = "sppm"
+
+    def __init__(self, props=None):
+        props = mi.Properties() if props is None else props
+        super().__init__(props)
+        p = Params(props, self.NAME)
+        self.photon_count = p.int("photon_count", 250_000, 1)
+        self.initial_radius = p.float("initial_radius", 0.0, 0.0)
+        self.radius_mode = p.choice("radius_mode", "per_pixel", RADIUS_MODES)
+        self.alpha = p.float("alpha", 2.0 / 3.0, 0.0, 1.0, min_open=True, max_open=True)
+        self.global_alpha = p.float("global_alpha", 2.0 / 3.0, 0.0, 1.0, min_open=True, max_open=True)
+        self.direct = p.choice("direct", "emitter", DIRECT_MODES)
+        self.iterations = p.int("iterations", 0, 0, allow_infinite=True)
+        self.timeout = p.float("timeout", -1.0)
+        self.max_depth = p.int("max_depth", -1, 1, allow_infinite=True)
+        self.rr_depth = p.int("rr_depth", 1, 1)
+        self.max_specular_depth = p.int("max_specular_depth", 8, 0)
+        self.camera_samples = p.int("camera_samples", 1, 1)
+        self.hide_emitters = p.bool("hide_emitters", False)
+        p.finish()
+        wrong = {"per_pixel": "global_alpha", "global": "alpha"}[self.radius_mode]
+        if wrong in props:
+            raise p.error(wrong, f"does not apply to radius_mode='{self.radius_mode}' "
+                          f"(alpha: per-pixel mode, Hachisuka & Jensen; global_alpha: "
+                          f"global mode, Knaus & Zwicker)")
+        if not (self.timeout == -1.0 or self.timeout > 0):
+            raise p.error("timeout", f"must be > 0 seconds or -1 (none), got {self.timeout}")
+        if self.FIXED_EYE_PASS and self.camera_samples != 1:
+            raise p.error("camera_samples", "must be 1 for ppm (its eye pass is fixed)")
+        if self.iterations == -1 and self.timeout <= 0:
+            raise p.error("iterations", "-1 (unlimited) needs a timeout > 0")
+        #: ``callback(iteration, snapshot, stats)`` after every iteration, if set:
+        #: ``snapshot()`` returns the current image (mi.TensorXf); returning False stops.
+        self.callback = None
+        #: What the last render did (for users and tests).
+        self.stats: dict = {}
+        #: The last global-mode render's mergeable result.
+        self.partial: Partial | None = None
+        #: Per-pixel mode: the statistics N, R, τ of the current (or last) render.
+        self.state: PixelState | None = None
+
+    # ------------------------------------------------------------------ entry points
+    def render(self, scene: mi.Scene, sensor=0, seed=0, spp: int = 0,
+               develop: bool = True, evaluate: bool = True):
+        sensor = begin_render(scene, sensor)
+        seed = int(seed[0]) if hasattr(seed, "__len__") else int(seed)
+        n = self.iterations
+        if n == 0:
+            n = spp if spp else sensor.sampler().sample_count()
+        with dr.suspend_grad():
+            film = Film(sensor)
+            L = self._run(scene, film, seed, 0, None if n == -1 else n)
+            return _develop(film, L)
+
+    def render_partial(self, scene: mi.Scene, sensor=0, seed: int = 0,
+                       first_iteration: int = 0, iterations: int | None = None) -> Partial:
+        """Global mode: iterations ``first_iteration`` ... of ``seed`` as a mergeable
+        :class:`Partial` (the radius follows the global iteration index). ``iterations``
+        None: the integrator's ``iterations`` (then the sensor's spp)."""
+        if self.radius_mode != "global":
+            raise ValueError(f"{self.NAME}: render_partial() needs radius_mode='global'")
+        if first_iteration < 0:
+            raise ValueError(f"{self.NAME}: first_iteration must be >= 0, got {first_iteration}")
+        sensor = begin_render(scene, sensor)
+        n = iterations if iterations is not None else self.iterations
+        if n == 0:
+            n = sensor.sampler().sample_count()
+        with dr.suspend_grad():
+            self._run(scene, Film(sensor), int(seed), int(first_iteration), None if n == -1 else n)
+        return self.partial
+
+    # ------------------------------------------------------------------ the loop
+    def _run(self, scene, film: Film, seed: int, first: int, n_max: int | None):
+        t0 = time.perf_counter()
+        deadline = t0 + self.timeout if self.timeout > 0 else None
+        per_pixel = self.radius_mode == "per_pixel"
+        r0 = self.initial_radius or auto_radius(scene, self.photon_count)
+        n_px = film.n_pixels
+        feat = scene_features(scene)
+        # A photon needs at least one segment from its visible point to the camera.
+        photon_depth = -1 if self.max_depth == -1 else self.max_depth - 1
+        trace = photon_depth != 0 and feat.n_emitters > 0 and feat.has_smooth
+        # Estimated once per render (it samples every emitter), not once per photon pass.
+        powers = emitter_powers(scene) if trace else None
+        if trace and powers.distribution is None:
+            log.warning("%s: the scene has no emitter with positive power; no photons traced",
+                        self.NAME)
+            trace = False
+        self.state = state = PixelState.new(n_px, r0) if per_pixel else None
+        acc_sum, acc_sq = dr.zeros(mi.Spectrum, n_px), dr.zeros(mi.Spectrum, n_px)
+        dr.make_opaque(acc_sum, acc_sq)   # not literals, or iteration 2 compiles anew
+        self.partial = None
+        fixed = (trace_visible_points(scene, film, seed, 0, self.max_depth,
+                                      self.max_specular_depth, self.hide_emitters)
+                 if self.FIXED_EYE_PASS else None)
+        times, done, stopped_by, mean_r = [], 0, "iterations", r0
+        self._table_size = None
+        counts = {"photons_stored": 0, "photons_dropped": 0, "paths_capped": 0}
+
+        def current():
+            if per_pixel:
+                return state.radiance(done)
+            return acc_sum / dr.opaque(mi.Float, float(max(done, 1)))
+
+        while n_max is None or done < n_max:
+            t_it = time.perf_counter()
+            it = first + done                  # global iteration index (0-based)
+            # ---------------------- Generate visible points ----------------------
+            K = self.camera_samples
+            vp = fixed if fixed is not None else trace_visible_points(
+                scene, film, seed, it, self.max_depth, self.max_specular_depth,
+                self.hide_emitters, K)
+            # ---------------------- Direct illumination ----------------------
+            direct = mi.Spectrum(vp.emitted)
+            if self.direct == "emitter":
+                direct += direct_at(scene, vp, seed_hash(seed, it, _KEY_DIRECT), self.max_depth)
+            if K > 1:
+                # The K samples' average for emission and direct light; the first sample's
+                # visible point for the photons (one per pixel and iteration, as in SPPM).
+                direct = dr.block_sum(direct, K) / K
+                vp = vp.take(dr.arange(mi.UInt32, n_px) * K)
+            # ---------------------- Trace photons and accumulate contributions ----------------------
+            if per_pixel:
+                radius = state.R
+                r_sum, k = dr.sum(dr.select(vp.found, radius, 0.0)), dr.count(vp.found)
+                dr.eval(r_sum, k)
+                mean_r = float(r_sum[0]) / int(k[0]) if int(k[0]) else mean_r
+            else:
+                mean_r = global_radius(r0, self.global_alpha, it + 1)
+                radius = dr.opaque(mi.Float, mean_r)
+            if trace:
+                phi, M = self._photon_pass(scene, powers, vp, radius, mean_r,
+                                           seed_hash(seed, it, _KEY_PHOTONS), photon_depth, counts)
+            else:
+                phi, M = dr.zeros(mi.Spectrum, n_px), dr.zeros(mi.Float, n_px)
+            # ---------------------- Update pixel values from this pass's photons ----------------------
+            if per_pixel:
+                state.update(direct, phi, M, self.alpha)
+            else:
+                x = direct + phi / (dr.pi * dr.square(radius))
+                acc_sum, acc_sq = acc_sum + x, acc_sq + dr.square(x)
+                dr.make_opaque(acc_sum, acc_sq)
+            done += 1
+            # ---------------------- Progress ----------------------
+            dr.sync_thread()
+            now = time.perf_counter()
+            times.append(now - t_it)
+            self.stats = {
+                "integrator": self.NAME, "radius_mode": self.radius_mode, "direct": self.direct,
+                "iterations": done, "first_iteration": first, "seed": seed,
+                "photon_paths": done * self.photon_count if trace else 0, **counts,
+                "initial_radius": r0, "mean_radius": mean_r, "time_s": now - t0,
+                "iteration_times_s": times, "stopped_by": stopped_by,
+            }
+            log.info("%s: iteration %d%s, %d photon paths, %.3f s (total %.2f s), mean radius %.4g",
+                     self.NAME, done, "" if n_max is None else f"/{n_max}",
+                     self.photon_count if trace else 0, times[-1], now - t0, mean_r)
+            if self.callback is not None and \
+                    self.callback(done, lambda: _develop(film, current()), self.stats) is False:
+                stopped_by = "callback"
+                break
+            # Stop when the next iteration, as long as the slowest so far, would end past the
+            # budget: the budget is then never exceeded by more than one iteration.
+            if deadline is not None and now + max(times) > deadline:
+                stopped_by = "timeout"
+                break
+        self.stats["stopped_by"] = stopped_by
+        if counts["photons_dropped"] or counts["paths_capped"]:
+            log.warning("%s: %d photon records with non-finite flux dropped, %d photon paths cut "
+                        "at %d bounces", self.NAME, counts["photons_dropped"],
+                        counts["paths_capped"], _photons.SAFETY_MAX_DEPTH)
+        if not per_pixel:
+            shape = (int(film.size[1]), int(film.size[0]), dr.size_v(mi.Spectrum))
+            to_np = lambda a: np.array(a, dtype=np.float64).reshape(shape[2], -1).T.reshape(shape)
+            self.partial = Partial(
+                to_np(acc_sum), to_np(acc_sq), done, [(seed, first, done)],
+                {"integrator": self.NAME, "photon_count": self.photon_count,
+                 "initial_radius": r0, "global_alpha": self.global_alpha,
+                 "direct": self.direct, "max_depth": self.max_depth, "rr_depth": self.rr_depth,
+                 "max_specular_depth": self.max_specular_depth,
+                 "camera_samples": self.camera_samples,
+                 "hide_emitters": self.hide_emitters, "shape": shape})
+        return current()
+
+    def _photon_pass(self, scene, powers, vp, radius, mean_r, seed, photon_depth, counts):
+        """Trace one photon pass and gather it at the visible points: (Φ, M)."""
+        pm = trace_photon_pass(scene, self.photon_count, seed, photon_depth, self.rr_depth, powers)
+        counts["photons_dropped"] += pm.n_dropped
+        counts["paths_capped"] += pm.n_capped
+        if len(pm) == 0:
+            n = dr.width(vp.found)
+            return dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
+        # Emitter sampling has the paths of the depth-1 photons already.
+        keep = pm.depth > 1 if self.direct == "emitter" else None
+        # The table size is fixed by the first pass: Dr.Jit bakes it into the grid's counting
+        # kernel (a scatter-add), so a size that follows each pass's photon count would
+        # compile a new kernel whenever it crosses a power of two.
+        if self._table_size is None:
+            self._table_size = max(2 * len(pm), 1024)
+        # Cells of twice the mean radius: a query of a typical radius visits ~2x2x2 cells.
+        grid = HashGrid(pm.position, 2.0 * mean_r, table_size=self._table_size, active=keep)
+        counts["photons_stored"] += grid.n_points
+        phi, M = gather_photons(pm, grid, vp, radius, self.max_depth)
+        dr.eval(phi, M)
+        return phi, M
+
+    def to_string(self):
+        return (f"{type(self).__name__}[photon_count={self.photon_count}, "
+                f"radius_mode={self.radius_mode}, direct={self.direct}]")
+
+
+def _develop(film: Film, L) -> mi.TensorXf:
+    """Per-pixel values through the film, with a box-filtered block whatever the film's
+    filter: SPPM's estimates are per pixel already (DRJIT_NOTES)."""
+    base = film.new_block()
+    block = mi.ImageBlock(base.size(), base.offset(), base.channel_count(),
+                          rfilter=mi.load_dict({"type": "box"}))
+    w = int(film.size[0])
+    idx = dr.arange(mi.UInt32, film.n_pixels)
+    pos = mi.Vector2f(mi.Vector2u(idx % w, idx // w)) + mi.Vector2f(film.film.crop_offset())
+    film.put(block, pos, L)
+    return film.develop(block)
+
+
+_DOC_PARAMS = r"""
+    .. pluginparameters::
+
+     * - photon_count
+       - |int|
+       - Photon paths traced per iteration. (Default: 250000)
+     * - initial_radius
+       - |float|
+       - Initial photon search radius in scene units; 0 chooses it from the scene size:
+         r = sqrt(16 A / (π photon_count)) with A the area of the non-delta surfaces (a disk
+         that receives ~16 photon paths per iteration at the mean density), at most 0.05 x
+         the scene's bounding-sphere radius. (Default: 0)
+     * - radius_mode
+       - |string|
+       - ``per_pixel``: per-pixel statistics N, R, τ (Hachisuka & Jensen 2009);
+         ``global``: one radius per iteration from Knaus & Zwicker's (2011) schedule,
+         independent iterations averaged (mergeable across runs, with a variance
+         estimate). (Default: per_pixel)
+     * - alpha
+       - |float|
+       - Per-pixel mode only: Hachisuka & Jensen's α in (0, 1), the fraction of each
+         iteration's photons kept in N (N ← N + αM). (Default: 2/3)
+     * - global_alpha
+       - |float|
+       - Global mode only: Knaus & Zwicker's α in (0, 1) of the radius schedule
+         r_{i+1}² = r_i² (i + α)/(i + 1), i.e. r_i² ∝ i^(α-1). (Default: 2/3)
+     * - direct
+       - |string|
+       - Direct light at the visible points: ``emitter`` (one emitter and one BSDF sample
+         per iteration, MIS, averaged over iterations) or ``photons`` (density estimation
+         of the depth-1 photons too). (Default: emitter)
+     * - iterations
+       - |int|
+       - Iterations (camera pass + photon pass each); 0 takes ``spp`` of ``mi.render``
+         (or the sensor's sample count), -1 runs until ``timeout``. (Default: 0)
+     * - timeout
+       - |float|
+       - Time budget in seconds (-1: none). No iteration is started that would end past
+         it if it took as long as the slowest so far; at least one runs. (Default: -1)
+     * - max_depth
+       - |int|
+       - Longest path in segments from the camera to the light, Mitsuba's meaning
+         (1: emitters seen directly, 2: direct light); -1 is unlimited. (Default: -1)
+     * - rr_depth
+       - |int|
+       - Photon depth at which Russian roulette starts (1: at every bounce, keeping
+         photon flux even). (Default: 1)
+     * - max_specular_depth
+       - |int|
+       - Delta bounces followed from the camera to find a visible point. (Default: 8)
+     * - camera_samples
+       - |int|
+       - sppm only: camera samples per pixel and iteration for the emission seen along delta
+         chains and for direct light; the photon estimate uses the first sample's visible
+         point (one per pixel and iteration, as in the paper). Emitters seen directly or
+         through mirrors and glass then anti-alias K times faster for little cost (the
+         camera pass is small next to the photon pass); 1 is the paper's SPPM. (Default: 1)
+     * - hide_emitters
+       - |bool|
+       - Hide directly visible emitters. (Default: false)
+
+    One iteration is one camera sample per pixel and one photon pass; the image is the
+    per-pixel estimate developed with a box filter, whatever the film's filter. Progress:
+    one INFO line per iteration on the ``pmint`` logger (silence it with
+    ``logging.getLogger("pmint").setLevel(logging.WARNING)``), and :attr:`callback`
+    (``callback(iteration, snapshot, stats)``, ``snapshot()`` giving the current image,
+    False stops) for notebooks collecting error-against-time curves. :attr:`stats` says
+    what the last render did; in global mode :attr:`partial` holds its mergeable result
+    (:func:`merge_partials`, :meth:`render_partial` for a range of iterations).
+"""
+
+
+class SPPM(_ProgressivePhotonMapper):
+    __doc__ = r"""
+    .. _integrator-sppm:
+
+    Stochastic progressive photon mapping (:monosp:`sppm`)
+    ------------------------------------------------------
+
+    Hachisuka & Jensen 2009: every iteration traces a new camera pass (so anti-aliasing,
+    depth of field and glossy paths converge), stores a visible point per pixel at the
+    first non-delta vertex, traces a photon pass and updates the pixel's N, R and τ.
+""" + _DOC_PARAMS + r"""
+    .. tabs::
+
+        .. code-tab:: xml
+
+            <integrator type="sppm">
+                <integer name="photon_count" value="500000"/>
+                <float name="timeout" value="60"/>
+                <integer name="iterations" value="-1"/>
+            </integrator>
+
+        .. code-tab:: python
+
+            {'type': 'sppm', 'photon_count': 500000, 'timeout': 60, 'iterations': -1}
+    """
+    FIXED_EYE_PASS = False
+    NAME = "sppm"
+
+
+class PPM(_ProgressivePhotonMapper):
+    __doc__ = r"""
+    .. _integrator-ppm:
+
+    Progressive photon mapping (:monosp:`ppm`)
+    ------------------------------------------
+
+    Hachisuka et al. 2008: the core of :monosp:`sppm` with the visible points of one fixed
+    eye pass (one sample per pixel, at a random position in it): each pixel converges to
+    the radiance at that one point, so pixels do not anti-alias (what SPPM fixes). Direct
+    light is still sampled anew every iteration.
+""" + _DOC_PARAMS + r"""
+    .. tabs::
+
+        .. code-tab:: python
+
+            {'type': 'ppm', 'photon_count': 200000}
+    """
+    FIXED_EYE_PASS = True
+    NAME = "ppm"
