@@ -40,7 +40,12 @@ def replicate(si, count: int, seed: int):
 
 
 def average(values, owner, n: int, count: int):
-    """Mean of each vertex's ``count`` sample values (inverse of :func:`replicate`)."""
+    """Mean of each vertex's ``count`` sample values (inverse of :func:`replicate`).
+
+    Non-finite samples count as zero: a vertex on an emitter's own surface samples that
+    emitter at distance 0 (infinite pdf, 0·inf = NaN), and one NaN would poison the pixel.
+    """
+    values = dr.select(dr.all(dr.isfinite(values), axis=0), values, 0.0)
     out = dr.zeros(mi.Spectrum, n)
     dr.scatter_add(out, values / count, owner)
     dr.eval(out)
