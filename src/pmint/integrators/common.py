@@ -25,6 +25,9 @@ class RNG:
         # Opaque seeds: a literal would give every pass its own kernel (recompiled each time).
         self.pcg = mi.PCG32(n, initstate=dr.opaque(mi.UInt64, seed_hash(seed, 1) << 16 | 0x9B),
                             initseq=dr.opaque(mi.UInt64, seed_hash(seed, 2)))
+        # Materialised: a later gather (take) from the lazy arange-based state would bake
+        # the batch size into its kernel, one new kernel per batch size.
+        dr.eval(self.pcg.state, self.pcg.inc)
 
     def take(self, idx) -> "RNG":
         """The streams of lanes ``idx`` (for compacted wavefronts)."""
@@ -61,7 +64,7 @@ class Film:
         sampler = self.sensor.sampler().clone()
         sampler.set_sample_count(spp)
         sampler.set_samples_per_wavefront(spp)
-        sampler.seed(seed_hash(seed, pass_index, 0xCA3E), self.n_pixels * spp)
+        sampler.seed(dr.opaque(mi.UInt32, seed_hash(seed, pass_index, 0xCA3E)), self.n_pixels * spp)
         ray, weight, pos = _sample_rays(self.sensor, sampler, spp)
         return sampler, ray, weight, pos
 
@@ -93,7 +96,7 @@ def _sample_rays(sensor: mi.Sensor, sampler: mi.Sampler, spp: int = 1):
     """Primary rays, ``spp`` per pixel (as Mitsuba's ADIntegrator.sample_rays)."""
     film = sensor.film()
     w, h = (int(c) for c in film.crop_size())
-    idx = dr.arange(mi.UInt32, w * h * spp) // spp
+    idx = dr.arange(mi.UInt32, w * h * spp) // dr.opaque(mi.UInt32, spp)  # no kernel per spp
     pix = mi.Vector2f(mi.Vector2u(idx % w, idx // w))
     pos_f = pix + sampler.next_2d()
     adjusted = pos_f / mi.ScalarVector2f(w, h)
@@ -106,6 +109,39 @@ def _sample_rays(sensor: mi.Sensor, sampler: mi.Sampler, spp: int = 1):
     # With a box filter, splat at the pixel itself (Mitsuba does the same).
     splat = (pix if film.rfilter().is_box_filter() else pos_f) + mi.Vector2f(film.crop_offset())
     return ray, weight, splat
+
+
+def accumulator(tp, n: int):
+    """A zero array that scatters write into: materialised (opaque), since scattering into
+    a literal bakes its size into the kernel (one new kernel per batch size)."""
+    out = dr.zeros(tp, n)
+    dr.make_opaque(out)
+    return out
+
+
+def compact(mask):
+    """(indices where ``mask`` holds, lane weights): ``dr.compress`` padded to >= 2 lanes.
+
+    Dr.Jit compiles width-1 inputs as broadcast scalars, a second variant of every kernel
+    met by chance when one lane is left; the pad is a copy of the lane with weight 0.
+    """
+    idx = dr.compress(mask)
+    n = dr.width(idx)
+    if n == 1:
+        i = int(idx[0])
+        return mi.UInt32([i, i]), mi.Float([1.0, 0.0])   # host arrays: no kernel of their own
+    w = dr.full(mi.Float, 1.0, n)
+    dr.make_opaque(w)   # a stored array either way, so both cases run the same kernels
+    return idx, w
+
+
+def add_at(target, value, index) -> None:
+    """``target[index] += value`` with atomics (ReduceMode.Direct).
+
+    Dr.Jit's default for LLVM expands the target into per-thread copies and bakes its size
+    into the kernel: every new batch size (spp, vertex count) compiled new kernels.
+    """
+    dr.scatter_add(target, value, index, mode=dr.ReduceMode.Direct)
 
 
 def mis_power(n_a, pdf_a, n_b, pdf_b):

@@ -24,7 +24,8 @@ from ..params import Params
 from ..scene_info import scene_features
 from ..search.grid import HashGrid
 from ..tracing.photons import trace_photons
-from .common import RNG, Film, begin_render, mis_power, seed_hash
+from .common import (RNG, Film, accumulator, add_at, begin_render, compact, mis_power,
+                     seed_hash)
 
 log = logging.getLogger("pmint")
 
@@ -46,8 +47,8 @@ def average(values, owner, n: int, count: int):
     emitter at distance 0 (infinite pdf, 0·inf = NaN), and one NaN would poison the pixel.
     """
     values = dr.select(dr.all(dr.isfinite(values), axis=0), values, 0.0)
-    out = dr.zeros(mi.Spectrum, n)
-    dr.scatter_add(out, values / count, owner)
+    out = accumulator(mi.Spectrum, n)
+    add_at(out, values / count, owner)
     dr.eval(out)
     return out
 
@@ -255,18 +256,18 @@ class PhotonMapper(mi.SamplingIntegrator):
         """``count`` camera samples per pixel: walk delta chains, shade non-delta vertices."""
         sampler, ray, beta, pos = film.camera_rays(seed, index, count)
         n = dr.width(pos)
-        L = dr.zeros(mi.Spectrum, n)
+        L = accumulator(mi.Spectrum, n)
         rng = RNG(n, seed_hash(seed, index, 0x5A))
 
         def emitted(depth, si, beta, lanes):
             # Emission seen directly or through delta lobes (E S* L paths).
             if depth > 0 or not self.hide_emitters:
-                dr.scatter_add(L, beta * si.emitter(scene).eval(si), lanes)
+                add_at(L, beta * si.emitter(scene).eval(si), lanes)
 
         def shade(depth, si, beta, lanes):
             # f_r,D part: direct light, caustics, final gathering.
             Lv = self.shade(scene, maps, si, seed_hash(seed, index, depth))
-            dr.scatter_add(L, beta * Lv, lanes)
+            add_at(L, beta * Lv, lanes)
 
         self.walk_delta_chain(scene, ray, beta, dr.arange(mi.UInt32, n), rng, emitted, shade)
         dr.eval(L)
@@ -293,10 +294,12 @@ class PhotonMapper(mi.SamplingIntegrator):
             smooth = valid & mi.has_flag(flags, mi.BSDFFlags.Smooth)
             delta = valid & mi.has_flag(flags, mi.BSDFFlags.Delta)
             dr.eval(si, smooth, delta)
-            idx = dr.compress(smooth)
+            idx, keep_w = compact(smooth)
             if dr.width(idx):
-                on_smooth(depth, dr.gather(mi.SurfaceInteraction3f, si, idx),
-                          dr.gather(mi.Spectrum, beta, idx), dr.gather(mi.UInt32, lanes, idx))
+                batch = (dr.gather(mi.SurfaceInteraction3f, si, idx),
+                         dr.gather(mi.Spectrum, beta, idx) * keep_w, dr.gather(mi.UInt32, lanes, idx))
+                dr.eval(batch)  # padded or not, the kernels that follow read the same inputs
+                on_smooth(depth, *batch)
             if depth == max_depth:
                 break
             bs, w = bsdf.sample(ctx_delta, si, rng.next_1d(), rng.next_2d(), delta)
@@ -304,11 +307,12 @@ class PhotonMapper(mi.SamplingIntegrator):
             alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
             ray = si.spawn_ray(si.to_world(bs.wo))
             dr.eval(alive, beta, ray, rng.pcg.state)
-            keep = dr.compress(alive)
+            keep, keep_w = compact(alive)
             if dr.width(keep) == 0:
                 break
             g = lambda x: dr.gather(type(x), x, keep)
-            ray, beta, lanes, rng = g(ray), g(beta), g(lanes), rng.take(keep)
+            ray, beta, lanes, rng = g(ray), g(beta) * keep_w, g(lanes), rng.take(keep)
+            dr.eval(ray, beta, lanes, rng.pcg.state, rng.pcg.inc)
 
     def estimate(self, maps, which, si, active=True, gather=False):
         """Radiance estimate of map ``which`` ('global' or 'caustic') at si (f_r,D part).
@@ -350,7 +354,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         if dr.width(idx):
             si_d = dr.gather(mi.SurfaceInteraction3f, si, idx)
             L_d = self.estimate(maps, "global", si_d, True, gather=True)
-            dr.scatter_add(L, L_d, idx)
+            add_at(L, L_d, idx)
             dr.eval(L)
         return L
 
@@ -359,7 +363,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         n = dr.width(si.p)
         if not self.final_gather:
             return self.estimate(maps, "global", si)
-        out = dr.zeros(mi.Spectrum, n)
+        out = accumulator(mi.Spectrum, n)
         # Samples of a vertex run as lanes of one batch (small batches leave cores idle),
         # in chunks of at most MAX_LANES lanes.
         per = max(self.direct_samples, self.glossy_samples, 1)
@@ -428,11 +432,11 @@ class PhotonMapper(mi.SamplingIntegrator):
 
         def emitted(depth, si_d, beta, lanes):
             if count_emission:
-                dr.scatter_add(out, beta * si_d.emitter(scene).eval(si_d), lanes)
+                add_at(out, beta * si_d.emitter(scene).eval(si_d), lanes)
 
         def smooth(depth, si_d, beta, lanes):
             flags_d = si_d.bsdf().flags()
-            dr.scatter_add(out, beta * self.gather_estimate(maps, si_d, flags_d, True), lanes)
+            add_at(out, beta * self.gather_estimate(maps, si_d, flags_d, True), lanes)
 
         g = lambda x: dr.gather(type(x), x, idx)
         self.walk_delta_chain(scene, g(next_ray), g(w), idx, rng.take(idx), emitted, smooth,
