@@ -1,4 +1,4 @@
-"""The ``pmint`` command: ``pmint demo``, ``pmint render SCENE -o out.exr``, ``pmint info``.
+"""The ``pmint`` command: ``pmint demo``, ``render SCENE -o out.exr``, ``compare``, ``info``.
 
 The command sets up a working LLVM before anything imports drjit (see
 :mod:`pmint.llvm`), so it works on machines whose default libLLVM is broken.
@@ -39,6 +39,13 @@ def _write(mi, image, out: pathlib.Path):
     return png
 
 
+def _integrator_name(integ) -> str:
+    name = type(integ).__name__
+    if name in ("MonteCarloIntegrator", "SamplingIntegrator", "AdjointIntegrator"):
+        name = str(integ).split("[", 1)[0].strip() or name   # Mitsuba's C++ plugins
+    return name
+
+
 def cmd_render(args) -> int:
     scene_path = pathlib.Path(args.scene)
     if not scene_path.exists():
@@ -58,15 +65,27 @@ def cmd_render(args) -> int:
     except Exception as e:  # Mitsuba reports XML errors with file and line
         print(f"pmint: cannot load {scene_path}: {e}", file=sys.stderr)
         return 2
+    integ = scene.integrator()
+    film = scene.sensors()[0].film()
+    spp = args.spp or scene.sensors()[0].sampler().sample_count()
+    print(f"pmint: rendering {scene_path.name} ({film.crop_size()[0]}x{film.crop_size()[1]}) "
+          f"with {_integrator_name(integ)}, {spp} spp, seed {args.seed} ...", flush=True)
     t0 = time.perf_counter()
+    if hasattr(integ, "callback"):   # progressive integrators: a line per iteration
+        n = getattr(integ, "iterations", 0) or spp
+        total = "?" if n == -1 else n
+
+        def progress(i, snapshot, stats):
+            print(f"  iteration {i}/{total}  {time.perf_counter() - t0:.1f} s",
+                  file=sys.stderr, flush=True)
+        integ.callback = progress
     image = mi.render(scene, spp=args.spp, seed=args.seed)
     import drjit as dr
     dr.eval(image)
     dr.sync_thread()
     dt = time.perf_counter() - t0
     png = _write(mi, image, pathlib.Path(args.output))
-    integ = scene.integrator()
-    print(f"pmint: rendered {scene_path.name} with {type(integ).__name__} in {dt:.2f} s "
+    print(f"pmint: rendered {scene_path.name} with {_integrator_name(integ)} in {dt:.2f} s "
           f"-> {args.output}, {png}")
     stats = getattr(integ, "stats", None)
     if stats:
@@ -81,6 +100,56 @@ def cmd_demo(args) -> int:
     args.spp = args.spp or 4   # about half a minute on 2 cores at the scene's 128 x 128
     args.integrator = args.integrator or None
     return cmd_render(args)
+
+
+def _param_value(text: str):
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text
+
+
+def _integrator_params(items) -> dict:
+    """``["photonmapper.glossy_samples=4", ...]`` -> {"photonmapper": {"glossy_samples": 4}}."""
+    out: dict = {}
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        name, dot, param = key.partition(".")
+        if not (sep and dot and name and param):
+            raise ValueError(f"--param {item!r}: expected INTEGRATOR.NAME=VALUE")
+        out.setdefault(name, {})[param] = _param_value(value)
+    return out
+
+
+def cmd_compare(args) -> int:
+    try:
+        params = _integrator_params(args.param)
+        crop = tuple(int(v) for v in args.crop.split(",")) if args.crop else None
+        if crop is not None and len(crop) != 4:
+            raise ValueError(f"--crop {args.crop!r}: expected X,Y,W,H")
+    except ValueError as e:
+        print(f"pmint: {e}", file=sys.stderr)
+        return 2
+    _setup(args.variant)
+    from .compare import compare, resolve_scene
+    try:
+        resolve_scene(args.scene)
+    except FileNotFoundError as e:
+        print(f"pmint: {e}", file=sys.stderr)
+        return 2
+    integrators = [s.strip() for s in args.integrators.split(",") if s.strip()]
+    try:
+        compare(args.scene, integrators, times=args.time, spp=args.spp, res=args.res or None,
+                seed=args.seed, out_dir=args.output, integrator_params=params, crop=crop)
+    except ValueError as e:
+        print(f"pmint: {e}", file=sys.stderr)
+        return 2
+    return 0
 
 
 def cmd_info(args) -> int:
@@ -110,10 +179,29 @@ def main(argv=None) -> int:
         sp.add_argument("--res", type=int, default=0, help="image width = height (scenes' $res)")
         sp.add_argument("--seed", type=int, default=0)
         sp.add_argument("--integrator", default=None, help="override the scene's $integrator")
+    sp = sub.add_parser("compare", help="error against time of several integrators on a scene "
+                        "with a reference: CSV, log-log plot, image grid")
+    sp.add_argument("scene", help="scene with a reference (path, or a name in scenes/)")
+    sp.add_argument("--integrators", default="path,photonmapper",
+                    help="comma-separated plugin names (default path,photonmapper)")
+    budget = sp.add_mutually_exclusive_group(required=True)
+    budget.add_argument("--time", type=float, nargs="+", metavar="S", help="wall-time budgets (s)")
+    budget.add_argument("--spp", type=int, nargs="+", metavar="N",
+                        help="samples per pixel (iterations for sppm/ppm)")
+    sp.add_argument("--res", type=int, default=0,
+                    help="image width = height: the reference's (0, default) or a divisor of it")
+    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--param", action="append", metavar="INTEGRATOR.NAME=VALUE",
+                    help="integrator parameter, e.g. photonmapper.glossy_samples=4 (repeatable)")
+    sp.add_argument("--crop", default=None, metavar="X,Y,W,H",
+                    help="zoomed region of the grid in pixels (default: where the reference "
+                         "has most detail)")
+    sp.add_argument("-o", "--output", default="out/compare", help="output folder")
     sub.add_parser("info", help="print the LLVM, Mitsuba and Dr.Jit set-up")
     args = ap.parse_args(argv)
     try:
-        return {"render": cmd_render, "demo": cmd_demo, "info": cmd_info}[args.cmd](args)
+        return {"render": cmd_render, "demo": cmd_demo, "compare": cmd_compare,
+                "info": cmd_info}[args.cmd](args)
     except Exception as e:
         from .llvm import LLVMError
         if isinstance(e, LLVMError):
