@@ -39,9 +39,6 @@ import argparse
 import datetime
 import hashlib
 import json
-import os
-import platform
-import re
 import subprocess
 import sys
 import time
@@ -95,19 +92,8 @@ def scene_dependencies(path: Path) -> dict[str, str]:
 
 
 def machine() -> dict:
-    cpu = None
-    try:
-        m = re.search(r"^model name\s*:\s*(.*)$", Path("/proc/cpuinfo").read_text(), re.M)
-        cpu = m.group(1).strip() if m else None
-    except OSError:
-        pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    return {"cpu": cpu or platform.processor(), "cores": os.cpu_count(), "usable_cores": usable,
-            "drjit_threads": dr.thread_count(), "platform": platform.platform(),
-            "python": platform.python_version()}
+    from pmint.machine import machine_info
+    return {**machine_info(), "drjit_threads": dr.thread_count()}
 
 
 def git_commit() -> str | None:

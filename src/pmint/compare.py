@@ -26,9 +26,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
-import platform
-import re
 import sys
 import time
 import xml.etree.ElementTree as ET
@@ -37,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from . import metrics
+from .machine import machine_line
 
 __all__ = ["compare", "CSV_COLUMNS", "DEFAULT_PARAMS", "reference_at", "errors",
            "box_downsample", "detail_crop", "write_csv", "read_csv", "plot_errors",
@@ -120,20 +118,6 @@ def errors(img, ref: np.ndarray, mask: np.ndarray) -> dict[str, float]:
     b = np.asarray(ref, np.float64)[..., :3][mask]
     return {"rmse": metrics.rmse(a, b), "relmse": metrics.relmse(a, b),
             "mare": metrics.mean_abs_rel_error(a, b)}
-
-
-def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        m = re.search(r"^model name\s*:\s*(.*)$", Path("/proc/cpuinfo").read_text(), re.M)
-        cpu = m.group(1).strip() if m else cpu
-    except OSError:
-        pass
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:
-        cores = os.cpu_count()
-    return f"{cpu}, {cores} cores"
 
 
 # ---------------------------------------------------------------------------- rendering
@@ -245,7 +229,7 @@ def compare(scene, integrators, times=None, spp=None, iterations=None, res: int 
     sc = mi.load_file(str(scene_path), res=str(res), integrator="path")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    machine, version = _machine(), mi.__version__
+    machine, version = machine_line(), mi.__version__
     say(f"pmint compare: {name} at {res}x{res}, {', '.join(integrators)}; "
         f"budgets ({kind}) {budgets}; seed {seed}; {machine}")
 
