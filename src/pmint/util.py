@@ -26,28 +26,3 @@ def concat(arrays: list):
         at += w
     dr.eval(out)
     return out
-
-
-def gather(tp, source, index, active=True):
-    """``dr.gather`` that keeps the type of ``source`` for static-of-dynamic arrays."""
-    return dr.gather(tp, source, index, active)
-
-
-def opaque_float(value: float) -> mi.Float:
-    """A float that changes between passes without recompiling the kernels that read it."""
-    return dr.opaque(mi.Float, float(value))
-
-
-def opaque_uint(value: int) -> mi.UInt32:
-    return dr.opaque(mi.UInt32, int(value))
-
-
-def max_channel(x):
-    """Largest spectral channel, per lane (Russian roulette and flux tests)."""
-    return dr.max(x, axis=0)
-
-
-def sync():
-    """Wait for every launched kernel; call before reading a clock."""
-    dr.eval()
-    dr.sync_thread()

@@ -1,7 +1,6 @@
 """Machinery shared by pmint's integrators: film and camera rays, RNG, specular chains."""
 from __future__ import annotations
 
-import time
 
 import drjit as dr
 import mitsuba as mi
@@ -155,15 +154,6 @@ def check_sensor(sensor: mi.Sensor) -> None:
     name = type(sensor).__name__
     if not isinstance(sensor, mi.Sensor):
         raise TypeError(f"pmint: sensor must be a mitsuba Sensor, got {name}")
-
-
-class Timer:
-    def __init__(self):
-        self.t0 = time.perf_counter()
-
-    def elapsed(self) -> float:
-        dr.sync_thread()
-        return time.perf_counter() - self.t0
 
 
 def begin_render(scene, sensor):
