@@ -29,8 +29,8 @@ def timed_render(scene, integrator, spp, seed):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="cornell-box-spheres")
-    ap.add_argument("--spp", type=int, default=32, help="photonmapper camera samples per pixel")
-    ap.add_argument("--glossy-samples", type=int, default=2)
+    ap.add_argument("--spp", type=int, default=1024, help="photonmapper camera samples per pixel")
+    ap.add_argument("--glossy-samples", type=int, default=1)
     ap.add_argument("--direct-samples", type=int, default=1)
     ap.add_argument("--global-photons", type=int, default=200_000)
     ap.add_argument("--caustic-photons", type=int, default=400_000)
