@@ -181,3 +181,28 @@ def test_constant_environment_over_plane():
                          "direct_samples": 2, "glossy_samples": 2}, spp=16)
     assert np.isfinite(img).all()
     assert abs(img.mean() / 0.5 - 1) < 0.02, img.mean()
+
+
+@pytest.mark.parametrize("max_depth", [2, 3])
+def test_max_depth_is_mitsubas(max_depth):
+    """max_depth counts segments from the camera to the light, as Mitsuba's path does.
+
+    max_depth 2 is direct light only (no photon counts); 3 adds one bounce (photons of
+    depth 1 at final-gather hits, caustic photons of depth 2). Compared with `path` at the
+    same max_depth by Cornell-box region means: direct light within 3 %; with a bounce within
+    5 %: under a depth limit the irradiance cache (which mixes depths) is off and gathers
+    use the fixed radius, whose edge blur measured -2.4 % to -4 % on the ceiling (lit only
+    indirectly), plus ~0.5 % noise of the 512-spp reference per region.
+    """
+    scene = load_scene("cornell-box", res=32)
+    ref = render(scene, {"type": "path", "max_depth": max_depth}, spp=512, seed=7)
+    img = render(scene, {"type": "photonmapper", "max_depth": max_depth, "global_photons": 200_000,
+                         "direct_samples": 2, "glossy_samples": 8}, spp=8)
+    assert np.isfinite(img).all()
+    for name, mask in cornell_regions(scene).items():
+        m, r = img[mask].mean(axis=0), ref[mask].mean(axis=0)
+        if r.max() > 1e-3:
+            tol = 0.03 if max_depth == 2 else 0.05
+            assert np.abs(m / np.maximum(r, 1e-6) - 1)[r > 1e-3].max() < tol, (name, m, r)
+        else:
+            assert m.max() < 1e-3, (name, m)

@@ -48,21 +48,25 @@ def delta_context(mode=None) -> mi.BSDFContext:
 
 
 def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
-                    kernel: str = "box", active=True):
+                    kernel: str = "box", active=True, max_depth: int | None = None):
     """Σ_p w_p f_r(x, ω_p, ω_o) Φ_p / (∫w dA) at ``si`` over the photons within ``radius``.
 
-    ``radius`` is a python float or per-lane mi.Float. Returns (L_r, photon count).
+    ``radius`` is a python float or per-lane mi.Float. ``max_depth``: only photons of at
+    most that many segments from the light (a path-length limit). Returns (L_r, count).
     """
     ctx = smooth_context()
     if isinstance(radius, (int, float)):
         radius = dr.opaque(mi.Float, float(radius))  # a literal would recompile per value
     r2 = dr.square(mi.Float(radius))
     view_side = dr.sign(dr.dot(si.to_world(si.wi), si.n))
+    depth_limit = None if max_depth is None else dr.opaque(mi.UInt32, max(int(max_depth), 0))
 
     def contribution(j, d2, mask):
         wi = dr.gather(mi.Vector3f, photons.wi, j, mask)
         flux = dr.gather(mi.Spectrum, photons.flux, j, mask)
         ok = mask & (dr.dot(wi, si.n) * view_side > 0)
+        if depth_limit is not None:
+            ok &= dr.gather(mi.UInt32, photons.depth, j, mask) <= depth_limit
         wo = si.to_local(wi)
         f_cos = bsdf.eval(ctx, si, wo, ok)
         # BSDF.eval returns f·|cos θ_o|; the density estimate needs f alone.
@@ -77,7 +81,8 @@ def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
 
 
 def knn_radiance(photons, grid, si, bsdf, k: int, r_max: float, min_photons: int,
-                 kernel: str = "box", active=True, r_guess: float | None = None):
+                 kernel: str = "box", active=True, r_guess: float | None = None,
+                 max_depth: int | None = None):
     """The seed's RadianceEstimate: k nearest photons within r_max, zero below ``min_photons``.
 
     k = 0 means a fixed-radius estimate at r_max. ``r_guess`` (< r_max) is a radius
@@ -90,7 +95,7 @@ def knn_radiance(photons, grid, si, bsdf, k: int, r_max: float, min_photons: int
         r, found = knn_radius(grid, si.p, k, r_max, active, r_guess)
     else:
         r = mi.Float(r_max)
-    L, count = photon_radiance(photons, grid, si, bsdf, r, kernel, active)
+    L, count = photon_radiance(photons, grid, si, bsdf, r, kernel, active, max_depth)
     if kernel == "box":
         # r_k passes through the k-th photon, so k photons over π r_k² overestimate the
         # density by k/(k-1) (exactly so for a Poisson process); (k-1)/(π r_k²) does not.

@@ -113,8 +113,11 @@ class PhotonMapper(mi.SamplingIntegrator):
          (Default: precomputed)
      * - max_depth
        - |int|
-       - Longest photon path in segments; -1 is unlimited (Russian roulette ends
-         paths, with a reported safety cap of 1024). (Default: -1)
+       - Longest path in segments from the camera to the light, as in Mitsuba's
+         ``path`` (2: direct light only); -1 is unlimited (Russian roulette ends photon
+         paths, with a reported safety cap of 1024). A limit makes every estimate count
+         only photons short enough, so final gathering then skips the irradiance cache,
+         which mixes all depths. (Default: -1)
      * - rr_depth
        - |int|
        - Depth at which photon Russian roulette starts; 1 applies the seed's rule
@@ -190,13 +193,18 @@ class PhotonMapper(mi.SamplingIntegrator):
         if feat.n_emitters == 0:
             left_out["global_map"] = left_out["caustic_map"] = "the scene has no emitter"
             want_global = want_caustic = False
+        if self.max_depth == 1:
+            left_out["global_map"] = left_out["caustic_map"] = \
+                "max_depth is 1: only emitters seen directly contribute"
+            want_global = want_caustic = False
         for name, (want, n, caustic_only, key) in {
                 "global_map": (want_global, self.global_photons, False, 1),
                 "caustic_map": (want_caustic, self.caustic_photons, True, 2)}.items():
             if not want:
                 maps[name] = None
                 continue
-            pm = trace_photons(scene, n, seed=seed_hash(seed, key), max_depth=self.max_depth,
+            photon_depth = -1 if self.max_depth == -1 else self.max_depth - 1
+            pm = trace_photons(scene, n, seed=seed_hash(seed, key), max_depth=photon_depth,
                                rr_depth=self.rr_depth, caustic_only=caustic_only)
             r = maps["radius_" + name.split("_")[0]]
             maps[name] = pm
@@ -218,7 +226,8 @@ class PhotonMapper(mi.SamplingIntegrator):
                 left_out[name] = "photon tracing stored no photon (nothing reached a non-delta surface)"
                 maps[name] = None
         maps["irradiance_cache"] = None
-        if maps.get("global_map") is not None and self.final_gather and self.gather_lookup == "precomputed":
+        if maps.get("global_map") is not None and self.final_gather and \
+                self.gather_lookup == "precomputed" and self.max_depth == -1:
             maps["irradiance_cache"] = precompute_irradiance(
                 maps["global_map"], maps["global_map_grid"], max(self.lookup_size // 4, 8),
                 maps["radius_global"], feat.smooth_area)
@@ -259,6 +268,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         L = accumulator(mi.Spectrum, n)
         rng = RNG(n, seed_hash(seed, index, 0x5A))
 
+        # Walk depth d reaches its vertex with d + 1 segments from the camera.
         def emitted(depth, si, beta, lanes):
             # Emission seen directly or through delta lobes (E S* L paths).
             if depth > 0 or not self.hide_emitters:
@@ -266,10 +276,15 @@ class PhotonMapper(mi.SamplingIntegrator):
 
         def shade(depth, si, beta, lanes):
             # f_r,D part: direct light, caustics, final gathering.
-            Lv = self.shade(scene, maps, si, seed_hash(seed, index, depth))
-            add_at(L, beta * Lv, lanes)
+            left = self.segments_left(depth + 1)
+            if left is None or left >= 1:
+                Lv = self.shade(scene, maps, si, seed_hash(seed, index, depth), left)
+                add_at(L, beta * Lv, lanes)
 
-        self.walk_delta_chain(scene, ray, beta, dr.arange(mi.UInt32, n), rng, emitted, shade)
+        walk = self.max_specular_depth if self.max_depth == -1 else \
+            min(self.max_specular_depth, self.max_depth - 1)
+        self.walk_delta_chain(scene, ray, beta, dr.arange(mi.UInt32, n), rng, emitted, shade,
+                              max_depth=walk)
         dr.eval(L)
         return L, pos
 
@@ -314,7 +329,12 @@ class PhotonMapper(mi.SamplingIntegrator):
             ray, beta, lanes, rng = g(ray), g(beta) * keep_w, g(lanes), rng.take(keep)
             dr.eval(ray, beta, lanes, rng.pcg.state, rng.pcg.inc)
 
-    def estimate(self, maps, which, si, active=True, gather=False):
+    def segments_left(self, segments: int):
+        """Segments a light path may still have at a vertex ``segments`` from the camera
+        (None: unlimited)."""
+        return None if self.max_depth == -1 else self.max_depth - segments
+
+    def estimate(self, maps, which, si, active=True, gather=False, photon_depth=None):
         """Radiance estimate of map ``which`` ('global' or 'caustic') at si (f_r,D part).
 
         ``gather``: a final-gather lookup; with gather_lookup = 'radius' it uses the fixed
@@ -335,16 +355,18 @@ class PhotonMapper(mi.SamplingIntegrator):
         # Materialise the inputs: otherwise each call site fuses its own ray tracing into
         # the query kernels and compiles a new kernel (seconds each for BSDF-rich scenes).
         dr.eval(si, active)
+        if photon_depth is not None and photon_depth < 1:
+            return mi.Spectrum(0.0)
         L, _ = knn_radiance(pm, maps[which + "_map_grid"], si, si.bsdf(), k,
                             r_max, self.min_photons, self.kernel, active,
-                            r_guess=maps[which + "_map_guess"])
+                            r_guess=maps[which + "_map_guess"], max_depth=photon_depth)
         return L
 
-    def gather_estimate(self, maps, si, flags, active):
+    def gather_estimate(self, maps, si, flags, active, photon_depth=None):
         """Outgoing radiance (non-delta lobes) at final-gather hits from the global map."""
         cache = maps.get("irradiance_cache")
         if cache is None:
-            return self.estimate(maps, "global", si, active, gather=True)
+            return self.estimate(maps, "global", si, active, gather=True, photon_depth=photon_depth)
         glossy = mi.has_flag(flags, mi.BSDFFlags.Glossy)
         dr.eval(si, active, glossy)
         L, found = cached_radiance(cache, si, si.bsdf(), active & ~glossy)
@@ -358,11 +380,14 @@ class PhotonMapper(mi.SamplingIntegrator):
             dr.eval(L)
         return L
 
-    def shade(self, scene, maps, si, seed):
-        """f_r,D · L_i at camera vertices ``si`` (a compact batch)."""
+    def shade(self, scene, maps, si, seed, left=None):
+        """f_r,D · L_i at camera vertices ``si`` (a compact batch).
+
+        ``left``: segments a light path may have from these vertices (None: unlimited).
+        """
         n = dr.width(si.p)
         if not self.final_gather:
-            return self.estimate(maps, "global", si)
+            return self.estimate(maps, "global", si, photon_depth=left)
         out = accumulator(mi.Spectrum, n)
         # Samples of a vertex run as lanes of one batch (small batches leave cores idle),
         # in chunks of at most MAX_LANES lanes.
@@ -372,8 +397,8 @@ class PhotonMapper(mi.SamplingIntegrator):
             c = dr.arange(mi.UInt32, c0, min(n, c0 + step))
             si_c = dr.gather(mi.SurfaceInteraction3f, si, c)
             L = self.direct(scene, si_c, seed_hash(seed, c0, 1))
-            L += self.estimate(maps, "caustic", si_c)
-            L += self.final_gathering(scene, maps, si_c, seed_hash(seed, c0, 2))
+            L += self.estimate(maps, "caustic", si_c, photon_depth=left)
+            L += self.final_gathering(scene, maps, si_c, seed_hash(seed, c0, 2), left)
             dr.scatter(out, L, c)
             dr.eval(out)  # a scatter target must not stay dirty into the next chunk's loops
         return out
@@ -392,7 +417,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         mis = dr.select(ds.delta, 1.0, mis_power(Nd, ds.pdf, Ng, pdf_b))
         return average(dr.select(ds.pdf > 0, f * em_w * mis, 0.0), owner, n, Nd)
 
-    def final_gathering(self, scene, maps, si, seed):
+    def final_gathering(self, scene, maps, si, seed, left=None):
         """BSDF-sampled rays: emitter hits are direct light (MIS), other hits the global map."""
         Nd, Ng = self.direct_samples, self.glossy_samples
         n = dr.width(si.p)
@@ -407,17 +432,28 @@ class PhotonMapper(mi.SamplingIntegrator):
         pdf_e = scene.pdf_emitter_direction(si, ds, ok)
         mis = mis_power(Ng, bs.pdf, Nd, pdf_e)
         L = dr.select(ok, w * si_y.emitter(scene).eval(si_y, ok) * mis, 0.0)
-        L += w * self.gather(scene, maps, si_y, ray, ok & si_y.is_valid(), rng)
+        # The gather ray is one segment: the light path at its hit may have left - 1.
+        L += w * self.gather(scene, maps, si_y, ray, ok & si_y.is_valid(), rng,
+                             None if left is None else left - 1)
         return average(L, owner, n, Ng)
 
-    def gather(self, scene, maps, si, ray, active, rng):
-        """Outgoing radiance at final-gather hits ``si``: global map, through delta chains."""
+    def gather(self, scene, maps, si, ray, active, rng, left=None):
+        """Outgoing radiance at final-gather hits ``si``: global map, through delta chains.
+
+        ``left``: segments a light path may have from the hits (None: unlimited).
+        """
+        n = dr.width(si.p)
+        if left is not None and left < 1:
+            return dr.zeros(mi.Spectrum, n)
         bsdf = si.bsdf(ray)
         flags = bsdf.flags()
         dr.eval(si, flags)
-        out = self.gather_estimate(maps, si, flags, active & mi.has_flag(flags, mi.BSDFFlags.Smooth))
+        out = self.gather_estimate(maps, si, flags, active & mi.has_flag(flags, mi.BSDFFlags.Smooth),
+                                   photon_depth=left)
         delta = active & mi.has_flag(flags, mi.BSDFFlags.Delta)
-        if self.max_specular_depth == 0 or not dr.any(delta):
+        chain = self.max_specular_depth - 1 if left is None else \
+            min(self.max_specular_depth - 1, left - 1)
+        if chain < 0 or not dr.any(delta):
             return out
         # Delta lobes at the first hit: follow the chain (compacted) and add what it finds.
         bs, w = bsdf.sample(delta_context(), si, rng.next_1d(), rng.next_2d(), delta)
@@ -430,17 +466,19 @@ class PhotonMapper(mi.SamplingIntegrator):
         # After a delta chain, emission is L S+ D light, which the caustic map holds.
         count_emission = maps.get("caustic_map") is None
 
+        # Chain vertex d (walk depth) lies d + 1 segments past the gather hit.
         def emitted(depth, si_d, beta, lanes):
             if count_emission:
                 add_at(out, beta * si_d.emitter(scene).eval(si_d), lanes)
 
         def smooth(depth, si_d, beta, lanes):
             flags_d = si_d.bsdf().flags()
-            add_at(out, beta * self.gather_estimate(maps, si_d, flags_d, True), lanes)
+            limit = None if left is None else left - (depth + 1)
+            add_at(out, beta * self.gather_estimate(maps, si_d, flags_d, True, limit), lanes)
 
         g = lambda x: dr.gather(type(x), x, idx)
         self.walk_delta_chain(scene, g(next_ray), g(w), idx, rng.take(idx), emitted, smooth,
-                              max_depth=self.max_specular_depth - 1)
+                              max_depth=chain)
         dr.eval(out)
         return out
 
