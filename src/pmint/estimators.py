@@ -47,6 +47,32 @@ def delta_context(mode=None) -> mi.BSDFContext:
     return ctx
 
 
+def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None):
+    """The per-photon term every density estimate shares: ``term(j, mask) -> (f_r Φ_p, ok)``.
+
+    f_r uses the non-delta lobes; photons arriving from the other side of the surface
+    than the viewer are skipped (the seed tests dot(ω_p, N) > 0; comparing with the
+    viewing side makes two-sided BSDFs seen from behind work too); ``depth_limit``
+    (mi.UInt32, one value or one per query, or None) keeps only photons of at most that
+    many segments from the light. Call it inside a grid query's callback.
+    """
+    ctx = smooth_context()
+    view_side = dr.sign(dr.dot(si.to_world(si.wi), si.n))
+
+    def term(j, mask):
+        wi = dr.gather(mi.Vector3f, photons.wi, j, mask)
+        flux = dr.gather(mi.Spectrum, photons.flux, j, mask)
+        ok = mask & (dr.dot(wi, si.n) * view_side > 0)
+        if depth_limit is not None:
+            ok &= dr.gather(mi.UInt32, photons.depth, j, mask) <= depth_limit
+        wo = si.to_local(wi)
+        # BSDF.eval returns f·|cos θ_o|; the density estimate needs f alone.
+        f = bsdf.eval(ctx, si, wo, ok) / dr.maximum(dr.abs(mi.Frame3f.cos_theta(wo)), 1e-6)
+        return dr.select(ok, f * flux, 0.0), ok
+
+    return term
+
+
 def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
                     kernel: str = "box", active=True, max_depth: int | None = None):
     """Σ_p w_p f_r(x, ω_p, ω_o) Φ_p / (∫w dA) at ``si`` over the photons within ``radius``.
@@ -54,25 +80,15 @@ def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
     ``radius`` is a python float or per-lane mi.Float. ``max_depth``: only photons of at
     most that many segments from the light (a path-length limit). Returns (L_r, count).
     """
-    ctx = smooth_context()
     if isinstance(radius, (int, float)):
         radius = dr.opaque(mi.Float, float(radius))  # a literal would recompile per value
     r2 = dr.square(mi.Float(radius))
-    view_side = dr.sign(dr.dot(si.to_world(si.wi), si.n))
     depth_limit = None if max_depth is None else dr.opaque(mi.UInt32, max(int(max_depth), 0))
+    term = photon_term(photons, si, bsdf, depth_limit)
 
     def contribution(j, d2, mask):
-        wi = dr.gather(mi.Vector3f, photons.wi, j, mask)
-        flux = dr.gather(mi.Spectrum, photons.flux, j, mask)
-        ok = mask & (dr.dot(wi, si.n) * view_side > 0)
-        if depth_limit is not None:
-            ok &= dr.gather(mi.UInt32, photons.depth, j, mask) <= depth_limit
-        wo = si.to_local(wi)
-        f_cos = bsdf.eval(ctx, si, wo, ok)
-        # BSDF.eval returns f·|cos θ_o|; the density estimate needs f alone.
-        f = f_cos / dr.maximum(dr.abs(mi.Frame3f.cos_theta(wo)), 1e-6)
-        w = kernel_weight(kernel, d2, r2)
-        return dr.select(ok, f * flux * w, 0.0)
+        value, _ = term(j, mask)
+        return value * kernel_weight(kernel, d2, r2)
 
     acc, count = grid.range_query(si.p, radius, contribution, mi.Spectrum(0.0), active)
     norm = dr.pi * r2 * _KERNEL_AREA[kernel]

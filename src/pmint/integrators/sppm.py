@@ -49,7 +49,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..estimators import delta_context, smooth_context
+from ..estimators import delta_context, photon_term, smooth_context
 from ..params import Params
 from ..scene_info import scene_features
 from ..search.grid import HashGrid
@@ -222,21 +222,12 @@ def gather_photons(photons, grid: HashGrid | None, vp: VisiblePoints, radius,
     if grid is None or grid.n_points == 0:
         return dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
     si = vp.si
-    bsdf = si.bsdf()
-    ctx = smooth_context()
-    view_side = dr.sign(dr.dot(si.to_world(si.wi), si.n))
     limit = None if max_depth == -1 else dr.opaque(mi.UInt32, max_depth) - vp.depth
+    term = photon_term(photons, si, si.bsdf(), limit)
 
     def contribution(j, d2, mask):
-        wi = dr.gather(mi.Vector3f, photons.wi, j, mask)
-        flux = dr.gather(mi.Spectrum, photons.flux, j, mask)
-        ok = mask & (dr.dot(wi, si.n) * view_side > 0)
-        if limit is not None:
-            ok &= dr.gather(mi.UInt32, photons.depth, j, mask) <= limit
-        wo = si.to_local(wi)
-        # BSDF.eval returns f·|cos θ_o|; the density estimate needs f alone.
-        f = bsdf.eval(ctx, si, wo, ok) / dr.maximum(dr.abs(mi.Frame3f.cos_theta(wo)), 1e-6)
-        return dr.select(ok, f * flux, 0.0), dr.select(ok, 1.0, 0.0)
+        value, ok = term(j, mask)
+        return value, dr.select(ok, 1.0, 0.0)
 
     (phi, M), _ = grid.range_query(si.p, radius, contribution,
                                    (mi.Spectrum(0.0), mi.Float(0.0)), vp.found)
