@@ -67,6 +67,18 @@ def _check_eps(eps: float) -> float:
 
 # ---------------------------------------------------------------------------- error metrics
 
+def _pixel_mask(mask, pixels, param: str, what: str, against: str) -> np.ndarray:
+    """A HxW boolean mask from booleans or 0/1 values; ValueError naming ``param`` otherwise."""
+    m = np.asarray(mask)
+    if m.shape != pixels:
+        raise ValueError(f"shape mismatch: {what} {m.shape} vs {against} pixels {pixels}")
+    if m.dtype != bool:
+        if not np.isin(m, (0, 1)).all():
+            raise ValueError(f"{param}: a non-boolean mask must contain only 0 and 1")
+        m = m.astype(bool)
+    return m
+
+
 def rmse(img, ref) -> float:
     """Root mean squared error, sqrt(mean((img - ref)^2)), over all pixels and channels."""
     a, b = _pair(img, ref)
@@ -101,14 +113,7 @@ def region_mean(img, region):
                              f"got {region!r}")
         values = a[sl].reshape(-1, *a.shape[2:])
     else:
-        m = np.asarray(region)
-        if m.shape != a.shape[:2]:
-            raise ValueError(f"shape mismatch: region mask {m.shape} vs img pixels {a.shape[:2]}")
-        if m.dtype != bool:
-            if not np.isin(m, (0, 1)).all():
-                raise ValueError("region: a non-boolean mask must contain only 0 and 1")
-            m = m.astype(bool)
-        values = a[m]
+        values = a[_pixel_mask(region, a.shape[:2], "region", "region mask", "img")]
     if values.shape[0] == 0:
         raise ValueError("region: selects no pixels")
     mean = values.mean(axis=0)
@@ -189,13 +194,7 @@ def z_test(img_mean, img_var, ref_mean, ref_var, alpha: float = 0.01,
 
     tested = np.ones(a.shape, bool)
     if mask is not None:
-        m = np.asarray(mask)
-        if m.shape != a.shape[:2]:
-            raise ValueError(f"shape mismatch: mask {m.shape} vs img_mean pixels {a.shape[:2]}")
-        if m.dtype != bool:
-            if not np.isin(m, (0, 1)).all():
-                raise ValueError("mask: a non-boolean mask must contain only 0 and 1")
-            m = m.astype(bool)
+        m = _pixel_mask(mask, a.shape[:2], "mask", "mask", "img_mean")
         tested = np.broadcast_to(m if a.ndim == 2 else m[..., None], a.shape).copy()
 
     v = va + vb
