@@ -337,9 +337,10 @@ class PhotonMapper(mi.SamplingIntegrator):
     def estimate(self, maps, which, si, active=True, gather=False, photon_depth=None):
         """Radiance estimate of map ``which`` ('global' or 'caustic') at si (f_r,D part).
 
-        ``gather``: a final-gather lookup; with gather_lookup = 'radius' it uses the fixed
-        radius that holds lookup_size photons at the mean density (one grid pass instead
-        of a k-NN search; final gathering averages out the extra noise).
+        ``gather``: a final-gather lookup: the fixed radius that holds lookup_size/4
+        photons at the mean density (one grid pass instead of a k-NN search; final
+        gathering averages out the extra noise). ``photon_depth``: only photons of at most
+        that many segments count (max_depth).
         """
         pm = maps.get(which + "_map")
         if pm is None:

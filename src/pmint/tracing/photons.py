@@ -110,7 +110,7 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
     check_count("rr_depth", rr_depth, 1)
     chunk_size = check_count("chunk_size", chunk_size)
     powers = powers or emitter_powers(scene)
-    emitted = [c for c in (powers.power_rgb and [sum(ch) for ch in zip(*powers.power_rgb)] or [])]
+    emitted = [sum(ch) for ch in zip(*powers.power_rgb)]   # Φ_total per channel
     if powers.distribution is None:
         log.warning("pmint: the scene has no emitter with positive power; no photons traced")
         return empty_map(n_paths, emitted)
