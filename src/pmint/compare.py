@@ -38,7 +38,7 @@ from .machine import machine_line
 
 __all__ = ["compare", "CSV_COLUMNS", "DEFAULT_PARAMS", "reference_at", "errors",
            "box_downsample", "detail_crop", "write_csv", "read_csv", "plot_errors",
-           "image_grid", "resolve_scene"]
+           "image_grid", "resolve_scene", "load_mask"]
 
 #: Columns of results.csv, in order.
 CSV_COLUMNS = ("scene", "integrator", "budget_kind", "budget", "spp", "wall_time_s",
@@ -66,15 +66,12 @@ METRICS = (("rmse", "RMSE"), ("relmse", "relMSE"), ("mare", "mean abs. rel. erro
 # ---------------------------------------------------------------------------- scenes, references
 
 def resolve_scene(scene) -> Path:
-    """A scene file: `scene` itself if it exists, else ``scenes/<scene>[.xml]`` of the checkout."""
-    p = Path(scene)
-    if p.is_file():
-        return p
-    scenes = metrics.reference_dir().parent / "scenes"
-    for cand in (scenes / p.name, scenes / f"{p.name}.xml"):
-        if cand.is_file():
-            return cand
-    raise FileNotFoundError(f"no scene file {scene!r} (looked in {scenes})")
+    """A scene file: `scene` itself if it exists, else the bundled scene of that name
+    (:func:`pmint.scenes.resolve`); FileNotFoundError names missing mesh/texture files."""
+    from . import scenes
+    p = scenes.resolve(scene)
+    scenes.check_dependencies(p)
+    return p
 
 
 def _scene_defaults(path: Path) -> dict[str, str]:
@@ -93,22 +90,78 @@ def box_downsample(img: np.ndarray, factor: int) -> np.ndarray:
     return img.reshape(h // factor, factor, w // factor, factor, *img.shape[2:]).mean(axis=(1, 3))
 
 
-def reference_at(scene, res: int | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+def load_mask(path, shape) -> np.ndarray:
+    """HxW booleans from a mask image (PNG, EXR, ...): True (white, > 0.5 of full scale)
+    where pixels are compared, False (black) where they are excluded. `shape` (H, W) is
+    the reference's; ValueError naming both sizes if they differ."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"no mask file {str(path)!r}")
+    if p.suffix.lower() == ".exr":
+        m = metrics.load_exr(p).astype(np.float64)
+    else:
+        import mitsuba as mi
+        a = np.array(mi.Bitmap(str(p)))
+        full = float(np.iinfo(a.dtype).max) if np.issubdtype(a.dtype, np.integer) else 1.0
+        m = a.astype(np.float64) / full
+    if m.ndim == 3:
+        m = m[..., :3].mean(axis=2) if m.shape[2] >= 3 else m[..., 0]
+    if m.shape != tuple(shape):
+        raise ValueError(f"mask {p} is {m.shape[1]}x{m.shape[0]}, the reference is "
+                         f"{shape[1]}x{shape[0]}: they must have the same resolution")
+    return m > 0.5
+
+
+def reference_at(scene, res: int | None = None, reference=None,
+                 mask=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """(reference image, valid-pixel mask, sidecar) of `scene` at `res` x `res` (None: the
     reference's own resolution), box-downsampled from the stored reference. A coarse pixel
-    is valid when all the fine pixels it covers are."""
+    is valid when all the fine pixels it covers are.
+
+    `reference`: an EXR file (any renderer's) instead of the scene's bundled reference; its
+    sidecar (``<stem>.json`` beside it, as :mod:`pmint.reference` writes) is read when
+    present, including its valid-pixel mask. `mask`: an image file whose black pixels are
+    left out of the errors (:func:`load_mask`), combined with the reference's own mask."""
     name = Path(scene).stem
-    ref, _, info = metrics.load_reference(name)
-    mask = metrics.reference_mask(name)
+    if reference is None:
+        from . import scenes
+        js = scenes.reference(scene)
+        if js is None:
+            raise FileNotFoundError(
+                f"no bundled reference for scene {name!r} (bundled: "
+                f"{', '.join(sorted(p.stem for p in scenes.references_dir().glob('*.json')))}); "
+                f"make one with `pmint reference {scene} -o ref.exr` and pass --reference ref.exr")
+        ref, _, info = metrics.load_reference(js)
+        valid = metrics.reference_mask(js)
+    else:
+        ref_path = Path(reference)
+        ref = metrics.load_exr(ref_path)
+        if ref.ndim == 2:
+            ref = np.repeat(ref[..., None], 3, axis=2)
+        ref = ref[..., :3]
+        metrics._image(ref, f"reference {ref_path}")
+        js = ref_path.with_name(ref_path.name[:-4] + ".json") \
+            if ref_path.name.lower().endswith(".exr") else None
+        info = json.loads(js.read_text()) if js is not None and js.is_file() else {}
+        vm = info.get("files", {}).get("valid_mask")
+        valid = (metrics.load_exr(js.parent / vm) > 0.5) if vm else \
+            np.ones(ref.shape[:2], bool)
+        info = {**info, "reference_file": str(ref_path)}
+    if mask is not None:
+        valid = valid & load_mask(mask, ref.shape[:2])
     h, w = ref.shape[:2]
-    res = res or w
-    if h != w or w % res:
+    if res is not None and res != w and (h != w or w % res):
         raise ValueError(f"res={res}: the reference of {name} is {w}x{h}; render at {w} "
-                         f"or at a divisor of it")
+                         f"or at a divisor of it" if h == w else
+                         f"res={res}: the reference of {name} is {w}x{h}: render at that "
+                         f"size (res applies to square references)")
+    res = res or w
     f = w // res
     ref = box_downsample(ref.astype(np.float64), f)
-    mask = box_downsample(mask.astype(np.float64), f) == 1.0
-    return ref, mask, info
+    valid = box_downsample(valid.astype(np.float64), f) == 1.0
+    if not valid.any():
+        raise ValueError(f"the mask leaves no pixel of the reference of {name} to compare")
+    return ref, valid, info
 
 
 def errors(img, ref: np.ndarray, mask: np.ndarray) -> dict[str, float]:
@@ -230,7 +283,7 @@ def compare(scene, integrators, times=None, spp=None, iterations=None, res: int 
             seed: int = 0, out_dir="out/compare", integrator_params: dict | None = None,
             crop=None, max_spp: int = 1 << 16, verbose: bool = True, executor: str = "local",
             address: str | None = None, workers: int | None = None,
-            cpus_per_worker: int = 1) -> list[dict]:
+            cpus_per_worker: int = 1, reference=None, mask=None) -> list[dict]:
     """Render `scene` with each of `integrators` (plugin names) at each budget and compare
     with the scene's reference; returns the rows of results.csv (dicts, :data:`CSV_COLUMNS`
     plus ``compile_s`` and ``integrator_params``).
@@ -241,7 +294,11 @@ def compare(scene, integrators, times=None, spp=None, iterations=None, res: int 
     is box-downsampled); None: the reference's. ``integrator_params``: {name: {param:
     value}} over :data:`DEFAULT_PARAMS` and the scene's ``max_depth``. ``crop``: (x, y, w,
     h) in pixels of the grid's zoomed region; None picks where the reference has most
-    detail. ``max_spp`` caps calibrated spp.
+    detail. ``max_spp`` caps calibrated spp. ``reference``: an EXR file to compare with
+    instead of the scene's bundled reference (any scene, any renderer; its JSON sidecar is
+    read when present); ``mask``: an image whose black pixels are excluded
+    (:func:`reference_at`). The scene must render at the reference's resolution (or, with
+    ``res``, at a divisor of a square reference's): a mismatch is a ValueError.
 
     ``executor="ray"`` renders the cells (integrator x budget) as tasks on Ray workers
     (:mod:`pmint.distributed`: ``workers`` long-lived actors of ``cpus_per_worker`` CPUs and
@@ -280,11 +337,26 @@ def compare(scene, integrators, times=None, spp=None, iterations=None, res: int 
     say = (lambda msg: print(msg, flush=True)) if verbose else (lambda msg: None)
     scene_path = resolve_scene(scene)
     name = scene_path.stem
-    ref, mask, _ = reference_at(name, res)
+    mask_file = mask
+    ref, mask, _ = reference_at(scene_path if reference is None else name, res,
+                                reference=reference, mask=mask_file)
     res = ref.shape[1]
     defaults = _scene_defaults(scene_path)
-    # The scene's own integrator is replaced by each compared one (mi.render(integrator=)).
-    sc = mi.load_file(str(scene_path), res=str(res), integrator="path")
+    # The scene's own integrator is replaced by each compared one (mi.render(integrator=));
+    # scenes without $res / $integrator parameters (a user's own) are loaded as they are.
+    load_params = {k: v for k, v in (("res", str(res)), ("integrator", "path"))
+                   if k in defaults}
+    try:
+        sc = mi.load_file(str(scene_path), **load_params)
+    except Exception as e:
+        raise ValueError(f"cannot load scene {scene_path}: {e}") from e
+    film_w, film_h = (int(v) for v in sc.sensors()[0].film().crop_size())
+    if (film_w, film_h) != (ref.shape[1], ref.shape[0]):
+        raise ValueError(f"resolution mismatch: scene {scene_path.name} renders "
+                         f"{film_w}x{film_h}, the reference "
+                         f"{'(' + str(reference) + ') ' if reference is not None else ''}"
+                         f"is {ref.shape[1]}x{ref.shape[0]}; render the reference at the "
+                         f"scene's film size")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     machine, version = machine_line(), mi.__version__
@@ -308,6 +380,11 @@ def compare(scene, integrators, times=None, spp=None, iterations=None, res: int 
 
     rows = []
     if executor == "ray":
+        if not {"res", "integrator"} <= set(defaults):
+            # pmint.distributed's workers load the scene with $res and $integrator.
+            raise ValueError(f"executor='ray' needs a scene with $res and $integrator "
+                             f"parameters; {scene_path.name} has "
+                             f"{', '.join(sorted(defaults)) or 'none'}: compare it locally")
         from .distributed import compare_cells
         cells = [(n, _integrator_params_for(n, defaults, integrator_params), kind, budget,
                   seed, max_spp) for n in integrators for budget in budgets]
@@ -321,14 +398,18 @@ def compare(scene, integrators, times=None, spp=None, iterations=None, res: int 
             add_row(integ_name, budget, np.array(r["image"], np.float32), r["spp"], r["wall_time_s"],
                     r["compile_s"], r["used"], r["machine"])
     else:
-        for integ_name in integrators:
-            renderer = _Renderer(mi, sc, integ_name,
-                                 _integrator_params_for(integ_name, defaults, integrator_params),
-                                 seed)
-            for budget in budgets:
-                add_row(integ_name, budget, *renderer.render(kind, budget, seed, max_spp),
-                        machine)
-            dr.flush_malloc_cache()
+        from .progress import bar
+        with bar(total=len(integrators) * len(budgets), desc="compare", unit="image") as pb:
+            for integ_name in integrators:
+                renderer = _Renderer(mi, sc, integ_name,
+                                     _integrator_params_for(integ_name, defaults,
+                                                            integrator_params), seed)
+                for budget in budgets:
+                    pb.set_postfix_str(f"{integ_name} {budget:g}")
+                    add_row(integ_name, budget, *renderer.render(kind, budget, seed, max_spp),
+                            machine)
+                    pb.update(1)
+                dr.flush_malloc_cache()
 
     write_csv(rows, out / "results.csv")
     plot_errors(rows, out / "error_vs_time.png")
@@ -336,6 +417,8 @@ def compare(scene, integrators, times=None, spp=None, iterations=None, res: int 
                       exclude=_background_mask(mi, sc))
     (out / "results.json").write_text(json.dumps(
         {"scene": name, "scene_file": str(scene_path), "res": res, "seed": seed,
+         "reference_file": str(reference) if reference is not None else None,
+         "mask_file": str(mask_file) if mask_file is not None else None,
          "budget_kind": kind, "budgets": budgets, "grid_crop_xywh": list(crop),
          "machine": machine, "mitsuba_version": version, "drjit_version": dr.__version__,
          "variant": mi.variant(), "executor": executor, "rows": rows}, indent=2))

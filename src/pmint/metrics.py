@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -320,17 +319,10 @@ def load_exr(path) -> np.ndarray:
 
 
 def reference_dir() -> Path:
-    """The folder of reference renders: $PMINT_REFERENCE_DIR, else the repository's
-    reference_renders/ (found above this file, then above the working directory)."""
-    env = os.environ.get("PMINT_REFERENCE_DIR")
-    if env:
-        return Path(env)
-    for start in (Path(__file__).resolve().parent, Path.cwd().resolve()):
-        for d in (start, *start.parents):
-            if (d / "reference_renders").is_dir() and (d / "scenes").is_dir():
-                return d / "reference_renders"
-    raise FileNotFoundError("cannot find reference_renders/: not inside a pmint checkout; "
-                            "set PMINT_REFERENCE_DIR")
+    """The folder of reference renders: $PMINT_REFERENCE_DIR, else the bundled references
+    (the checkout's reference_renders/, or the installed wheel's copy: pmint.scenes)."""
+    from .scenes import references_dir
+    return references_dir()
 
 
 def _sidecar_path(scene) -> Path:
