@@ -470,3 +470,34 @@ def test_mono_variant():
     Q = queries(rng, P, 0.1, n=60)
     check_range(grid, P, Q, 0.05, rng.random(len(P)).astype(np.float32))
     check_knn(grid, P, Q, 20, 0.1)
+
+
+def test_index_free_grid_answers_like_the_indexed_one():
+    """``index=False``: the caller's data permuted once into the grid's order, ``j`` the
+    sorted position; counts, sums and k-NN radii equal those of the indexed grid, and the
+    grid's only per-point array is the sorted points (plus 4 bytes per slot)."""
+    rng = np.random.default_rng(11)
+    n = 20_000
+    pts = rng.random((3, n)).astype(np.float32)
+    val = rng.random(n).astype(np.float32)
+    keep = rng.random(n) < 0.8
+    P = mi.Point3f(pts)
+    q = mi.Point3f(rng.random((3, 500)).astype(np.float32))
+    a = HashGrid(P, 0.05, active=mi.Bool(keep))
+    b = HashGrid(P, 0.05, table_size=n, active=mi.Bool(keep), index=False)
+    vb = b.permute(mi.Float(val))
+    assert np.array_equal(np.array(b.order), np.array(a.order))
+    b.release_order()
+    assert b.order is None and b.table_size == 32768
+    fa = lambda j, d2, m: dr.gather(mi.Float, mi.Float(val), j, m)
+    fb = lambda j, d2, m: dr.gather(mi.Float, vb, j, m)
+    (sa, ca), (sb, cb) = (a.range_query(q, 0.07, fa, mi.Float(0)),
+                          b.range_query(q, 0.07, fb, mi.Float(0)))
+    assert np.array_equal(np.array(ca), np.array(cb)) and np.array(ca).sum() > 0
+    assert np.allclose(np.array(sa), np.array(sb), rtol=1e-6)
+    ra, na = a.knn(q, 10, 0.2)
+    rb, nb = b.knn(q, 10, 0.2)
+    assert np.array_equal(np.array(ra), np.array(rb)) and np.array_equal(np.array(na), np.array(nb))
+    assert np.array_equal(np.array(b.sorted_positions.x), np.array(a.sorted_positions.x))
+    with pytest.raises(ValueError):
+        b.permute(mi.Float(val))

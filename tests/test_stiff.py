@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 import pmint
-from conftest import diffuse
+from conftest import SCENES, diffuse
 from render_utils import primary_hits
 
 
@@ -157,6 +157,76 @@ def test_far_from_origin_warns_about_position_precision(caplog):
         caplog.clear()
         with caplog.at_level(logging.WARNING, logger="pmint"):
             render(scene, name, photons=5_000, spp=2)
+        assert "position spacings" in caplog.text, name
+
+
+def cornell_spheres_moved(shift, res=16, spp=4):
+    """scenes/cornell-box-spheres.xml (a 2 x 2 x 2 room, area light 0.01 below the ceiling,
+    chrome and glass spheres of radius 0.3 resting 1 mm above the floor) moved by
+    (shift, 0, 0): every transform gets a final translation, the sphere centres move."""
+    import re
+    txt = (SCENES / "cornell-box-spheres.xml").read_text()
+    s = float(shift)
+    txt = txt.replace("</transform>", f'<translate value="{s!r}, 0, 0"/></transform>')
+
+    def move(m):
+        x, y, z = (float(v) for v in m.group(1).split(","))
+        return f'<point name="center" value="{x + s!r}, {y!r}, {z!r}"/>'
+
+    txt = re.sub(r'<point name="center" value="([^"]+)"/>', move, txt)
+    return mi.load_string(txt, res=str(res), spp=str(spp), integrator="path")
+
+
+def _path_ratio(shift, res):
+    """Image mean of Mitsuba's ``path`` moved by ``shift`` over unmoved: its own loss to ray
+    offsets of 1500 ε (1 + |p|) (0.9 units at 1e4); measured 0.943 at 1e4, 0.61 at 1e5."""
+    props = {"type": "path", "max_depth": 64}
+    a = render_plain(cornell_spheres_moved(0.0, res), props, 256)
+    b = render_plain(cornell_spheres_moved(shift, res), props, 256)
+    return b.mean() / a.mean()
+
+
+def render_plain(scene, props, spp, seed=1):
+    return np.array(mi.render(scene, integrator=mi.load_dict(props), spp=spp, seed=seed))
+
+
+@pytest.mark.parametrize("name", INTEGRATORS)
+def test_cornell_specular_spheres_moved_1e4(name):
+    """The mirror/glass Cornell box moved 1e4 from the origin keeps its image mean within
+    the loss of Mitsuba's ``path`` there plus 4.5 standard errors (issue 16).
+
+    Measured (32x32, before -> after the ray offsets of pmint.tracing.rays): photonmapper
+    +3.7 % -> -2.7 %, sppm +2.7 % -> -2.6 %, ppm -3.4 %, vcm +2.1 %, bdpt +2.0 %; path -5.7 %.
+    (The issue's -9 %/-8 % came from its own scene; the causes were the same: Mitsuba's
+    offsets of 0.9 started light photons mid-room, skipped the spheres' shadows and contact
+    caustics, and put refracted rays outside the glass.) What is left is the floor under
+    the glass sphere: it lies 1 mm (one float32 spacing) below the sphere, less than any
+    safe offset, so rays leaving the sphere's bottom pass through the floor."""
+    res = 16
+    path_loss = abs(1.0 - _path_ratio(1e4, res))
+    ref, _ = render(cornell_spheres_moved(0.0, res), name, seed=1)
+    img, _ = render(cornell_spheres_moved(1e4, res), name, seed=1)
+    ratio = img.mean() / ref.mean()
+    # The two renders share their seeds; the standard error of the mean of the pixel
+    # differences bounds the noise of the ratio.
+    se = (img - ref).std(ddof=1) / math.sqrt(img.size) / ref.mean()
+    assert abs(ratio - 1.0) < path_loss + 4.5 * se, \
+        f"{name}: mean ratio {ratio:.4f} (path {1 - path_loss:.4f}, std error {se:.4f})"
+
+
+@pytest.mark.parametrize("name", INTEGRATORS)
+def test_cornell_specular_spheres_moved_1e5_warns(name, caplog):
+    """At 1e5 float32 positions are 7.8e-3 apart, radii of a few hundredths a few spacings:
+    every density estimator says so on the ``pmint`` logger (no silent loss) and renders
+    finitely. bdpt has no radius; it stays within path's loss there (path: -39 %)."""
+    res = 16
+    with caplog.at_level(logging.WARNING, logger="pmint"):
+        img, _ = render(cornell_spheres_moved(1e5, res), name, spp=2 if name in KNOWN else None,
+                        photons=5_000 if name in KNOWN else None, seed=1)
+    if name == "bdpt":
+        ref, _ = render(cornell_spheres_moved(0.0, res), name, seed=1)
+        assert abs(img.mean() / ref.mean() - 1.0) < abs(1.0 - _path_ratio(1e5, res))
+    else:
         assert "position spacings" in caplog.text, name
 
 
@@ -415,20 +485,33 @@ def test_near_specular_rough_conductor_and_dielectric(name):
     """Rough conductor and dielectric at α = 1e-3 (f up to ~1e5) and a rough dielectric at
     0.3 over a floor: finite, and the floor beside the spheres (direct light by emitter
     sampling and the weak indirect light) is what the same scene with the delta BSDFs
-    gives: the α → 0 limit."""
-    def scene(rough):
+    gives: the α → 0 limit. Integrators that refuse rough dielectrics (pmint.support,
+    docs/support.md: photon density estimates and merging lose or misweight the light they
+    transmit) must say so naming the BSDF; for them the α → 0 limit is checked with the rough
+    conductor alone."""
+    from pmint.support import UnsupportedScene
+
+    def scene(rough, glass_rough=True):
         c = {"type": "roughconductor", "alpha": 1e-3} if rough else {"type": "conductor"}
-        g = {"type": "roughdielectric", "alpha": 1e-3} if rough else {"type": "dielectric"}
+        g = {"type": "roughdielectric", "alpha": 1e-3} if rough and glass_rough \
+            else {"type": "dielectric"}
+        g2 = {"type": "roughdielectric", "alpha": 0.3} if glass_rough else {"type": "dielectric"}
         return mi.load_dict({
             "type": "scene", "light": point([0, 0, 3], 10.0),
             "c": {"type": "sphere", "radius": 0.4, "center": [-0.5, 0, 0.4], "bsdf": c},
             "g": {"type": "sphere", "radius": 0.4, "center": [0.5, 0, 0.4], "bsdf": g},
-            "g2": {"type": "sphere", "radius": 0.3, "center": [0, 0.8, 0.3],
-                   "bsdf": {"type": "roughdielectric", "alpha": 0.3}},
+            "g2": {"type": "sphere", "radius": 0.3, "center": [0, 0.8, 0.3], "bsdf": g2},
             "floor": {"type": "rectangle", "to_world": T().scale(3), "bsdf": diffuse([0.5] * 3)},
             "sensor": cam([0, -3, 3], [0, 0, 0], res=8)})
-    rough, _ = render(scene(True), name, photons=10_000)
-    smooth, _ = render(scene(False), name, photons=10_000)
+    try:
+        rough, _ = render(scene(True), name, photons=10_000)
+        glass = True
+    except Exception:
+        raised(UnsupportedScene, "roughdielectric",
+               lambda: render(scene(True), name, photons=10_000))
+        rough, _ = render(scene(True, glass_rough=False), name, photons=10_000)
+        glass = False
+    smooth, _ = render(scene(False, glass_rough=glass), name, photons=10_000)
     # Rows 6-7: floor in front of the spheres (no caustic, no sphere in view).
     a, b = rough[6:, :, 0].mean(), smooth[6:, :, 0].mean()
     assert a > 0 and abs(a / b - 1) < 0.03, (name, a, b)

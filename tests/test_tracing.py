@@ -184,3 +184,47 @@ def test_nothing_stored_is_a_warning(caplog):
     })
     pm = trace_photons(scene, 1000)
     assert len(pm) == 0 and "stored no photon" in caplog.text
+
+
+def test_reserved_records_grow_and_give_the_same_photons(monkeypatch, caplog):
+    """Past the pilot, records are written into arrays reserved from its prediction; a
+    prediction far too short grows them (INFO line) and changes no photon."""
+    import logging
+    from pmint.tracing import photons
+    scene = mi.load_dict(closed_sphere(0.5))
+    ref = trace_photons(scene, 60_000, seed=5)
+    monkeypatch.setattr(photons, "RESERVE_MARGIN", -0.8)
+    with caplog.at_level(logging.INFO, logger="pmint"):
+        pm = trace_photons(scene, 60_000, seed=5)
+    assert "growing" in caplog.text
+    assert len(pm) == len(ref)
+    for a, b in [(pm.position, ref.position), (pm.flux_code, ref.flux_code),
+                 (pm.wi_code, ref.wi_code), (pm.nd_code, ref.nd_code)]:
+        assert np.array_equal(np.array(a), np.array(b))
+
+
+def test_photons_far_from_the_origin_start_on_their_light():
+    """Moved 1e4 from the origin, an area light's photons start within two small ray offsets
+    of the light (pmint.tracing.rays: 2^-18 (1 + |p|) = 0.04 there; Mitsuba's sample_ray
+    put them 0.9 units off, mid-room), and the direct photons land where they do unmoved."""
+    from pmint.tracing.rays import SPAWN_OFFSET
+
+    def scene_at(shift):
+        return mi.load_dict({
+            "type": "scene",
+            "light": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate(
+                [shift, 0.0, 0.99]).rotate([1, 0, 0], 180).scale(0.2),
+                      "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [1, 1, 1]}}},
+            "floor": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([shift, 0, 0]),
+                      "bsdf": diffuse([0.5] * 3)}})
+
+    far = scene_at(1e4)
+    ray, _, _ = sample_emission(far, emitter_powers(far), 10_000, mi.PCG32(10_000))
+    z = np.array(ray.o.z)
+    off = SPAWN_OFFSET * (1 + 1e4)
+    assert (z <= 0.99).all() and (z >= 0.99 - 2 * off).all(), (z.min(), z.max())
+    ref, moved = (trace_photons(scene_at(s), 20_000, seed=2, max_depth=1) for s in (0.0, 1e4))
+    assert abs(len(moved) - len(ref)) <= 5
+    r_ref = np.linalg.norm(np.array(ref.position)[:2], axis=0)
+    r_far = np.linalg.norm(np.array(moved.position)[:2] - [[1e4], [0]], axis=0)
+    assert abs(r_far.mean() / r_ref.mean() - 1) < 1e-3

@@ -190,14 +190,25 @@ class HashGrid:
         origin (mi.Point3f): one lane, the bounding-box minimum of the stored points (0 for
             an empty grid); cell coordinates are measured from it.
         order (mi.UInt32): ``n_points`` lanes, original point indices sorted by slot
-            (increasing within a slot).
+            (increasing within a slot); with ``index=False`` until :meth:`release_order`.
+        points (mi.Point3f): with ``index=False``, the stored points in sorted order (the
+            grid's only per-point array; callers may share it as their positions).
         cell_offsets (mi.UInt32): ``table_size + 1`` lanes; slot ``h`` owns sorted positions
             ``[cell_offsets[h], cell_offsets[h + 1])``. ``cell_start`` / ``cell_end`` are the
             same as two ``table_size``-lane views.
     """
 
     def __init__(self, positions: mi.Point3f, cell_size: float,
-                 table_size: int | None = None, active: mi.Bool | None = None):
+                 table_size: int | None = None, active: mi.Bool | None = None,
+                 index: bool = True):
+        """``index=False``: the caller keeps its per-point data in the grid's order (it
+        permutes it once with :meth:`permute`, then calls :meth:`release_order`), and every
+        query passes ``fn`` the sorted position as ``j`` (as ``sorted_index=True``). The grid
+        then holds the sorted points (12 bytes, shareable with the caller) and the slot
+        offsets (4 bytes per slot) only, instead of a 16-byte record (position and original
+        index) and the order (4 bytes) per point: photon maps keep their positions in it."""
+        self._indexed = bool(index)
+        self.points = None
         try:
             cs = float(cell_size)
         except (TypeError, ValueError):
@@ -209,12 +220,17 @@ class HashGrid:
 
         pos = mi.Point3f(dr.detach(positions))
         n_in = dr.width(pos)
-        n = 0
+        n, idx = 0, None
         if n_in > 0:
-            mask = dr.full(mi.Bool, True, n_in) if active is None else mi.Bool(active)
-            mask &= dr.isfinite(pos.x) & dr.isfinite(pos.y) & dr.isfinite(pos.z)
-            idx = dr.compress(mask)
-            n = dr.width(idx)
+            finite = dr.isfinite(pos.x) & dr.isfinite(pos.y) & dr.isfinite(pos.z)
+            bad = dr.count(~finite)
+            dr.eval(bad)
+            if active is None and int(bad[0]) == 0:
+                n = n_in   # every point: no index array (4 bytes per point less at the peak)
+            else:
+                idx = dr.compress(finite if active is None else mi.Bool(active) & finite)
+                n = dr.width(idx)
+            del finite
 
         self.cell_size = cs
         self.n_points = int(n)
@@ -234,6 +250,7 @@ class HashGrid:
             self._dims = dr.opaque(mi.Vector3i, 0)
             self.order = dr.zeros(mi.UInt32, 0)
             self._records = dr.zeros(mi.Float, 0)
+            self.points = mi.Point3f()
             self.cell_offsets = dr.opaque(mi.UInt32, 0, T + 1)
             return
 
@@ -259,12 +276,28 @@ class HashGrid:
                 f"{spacing:g} of these points", RuntimeWarning, stacklevel=2)
         self.origin = lo
 
-        cell = self._cell_of(pos)
-        self._dims = mi.Vector3i(dr.max(cell.x), dr.max(cell.y), dr.max(cell.z)) + 1
-        slot = self._hash(cell)
+        # The largest cell is that of the bounding-box maximum (the cell expression is
+        # monotone per axis): no per-point cell array (12 bytes per point) is stored.
+        self._dims = self._cell_of(hi) + 1
+        slot = self._hash(self._cell_of(pos))
+        dr.eval(slot, self._dims)
 
         # ---------------------- Sort points by slot ----------------------
         perm = dr.argsort(slot)  # stable: equal slots keep increasing original index
+        if not self._indexed:
+            # The sorted points alone; the order goes to the caller (release_order).
+            del slot
+            self.points = dr.gather(mi.Point3f, pos, perm)
+            self.order = perm if n == n_in else dr.gather(mi.UInt32, idx, perm)
+            del perm, pos
+            self._records = None
+            dr.eval(self.points, self.order)
+            sorted_slot = self._hash(self._cell_of(self.points))
+            counts = dr.zeros(mi.UInt32, T + 1)
+            dr.scatter_add(counts, mi.UInt32(1), sorted_slot)
+            self.cell_offsets = dr.prefix_sum(counts)
+            dr.eval(self.cell_offsets, self.origin, self._dims)
+            return
         rank = dr.empty(mi.UInt32, n)
         dr.scatter(rank, dr.arange(mi.UInt32, n), perm)
         # One 16-byte record per sorted point (x, y, z, original index bits), read by one
@@ -272,6 +305,8 @@ class HashGrid:
         # Scattered to its rank, not gathered through perm: one random 16-byte write per
         # point instead of four random 4-byte reads (measured 25% faster build).
         self._records = dr.empty(mi.Float, 4 * n)
+        if idx is None:
+            idx = dr.arange(mi.UInt32, n)
         dr.scatter(self._records, mi.Vector4f(pos.x, pos.y, pos.z,
                                               dr.reinterpret_array(mi.Float, idx)), rank)
         dr.eval(self._records)
@@ -301,9 +336,17 @@ class HashGrid:
         return dr.gather(mi.UInt32, self.cell_offsets,
                          dr.arange(mi.UInt32, self.table_size) + 1)
 
+    def release_order(self) -> None:
+        """Drop ``order`` (``index=False`` grids, once the caller has permuted its data)."""
+        if self._indexed:
+            raise ValueError("HashGrid.release_order(): an indexed grid needs its order")
+        self.order = None
+
     @property
     def sorted_positions(self) -> mi.Point3f:
         """``positions[order]``: the stored points in sorted order."""
+        if not self._indexed:
+            return self.points
         rec = dr.gather(mi.Vector4f, self._records, dr.arange(mi.UInt32, self.n_points))
         return mi.Point3f(rec.x, rec.y, rec.z)
 
@@ -314,6 +357,8 @@ class HashGrid:
         points are then contiguous in memory, which measured about 2x faster than gathering
         by original index (4 M points, 50 per query).
         """
+        if self.order is None:
+            raise ValueError("HashGrid.permute(): the order was released")
         return _tree_map(lambda v: dr.gather(type(v), v, self.order), values)
 
     def coherent_order(self, p: mi.Point3f) -> mi.UInt32:
@@ -417,13 +462,17 @@ class HashGrid:
             # ---------------------- Points at the cursor ----------------------
             for _ in range(unroll):
                 has_pt = j < end
-                rec = dr.gather(mi.Vector4f, self._records, j, has_pt)
-                x = mi.Point3f(rec.x, rec.y, rec.z)
+                if self._indexed:
+                    rec = dr.gather(mi.Vector4f, self._records, j, has_pt)
+                    x = mi.Point3f(rec.x, rec.y, rec.z)
+                else:
+                    x = dr.gather(mi.Point3f, self.points, j, has_pt)
                 cj = self._cell_of(x)
                 own = (cj.x == cell.x) & (cj.y == cell.y) & (cj.z == cell.z)
                 d2 = dr.squared_norm(x - p)
                 mask = has_pt & own & (d2 <= r2)
-                idx = j if sorted_index else dr.reinterpret_array(mi.UInt32, rec.w)
+                idx = j if (sorted_index or not self._indexed) else \
+                    dr.reinterpret_array(mi.UInt32, rec.w)
                 st = step(st, dr.select(has_pt, idx, 0), d2, mask)
                 j = dr.select(has_pt, j + 1, j)
 
