@@ -323,3 +323,81 @@ def test_many_iterations_on_a_tiny_image():
     last = integ.render_partial(scene, seed=2, first_iteration=9999, iterations=1)
     assert np.isfinite(last.mean()).all() and (last.mean() > 0).all()
     assert integ.stats["radius"] == pytest.approx(integ.stats["initial_radius"] * 10000 ** -0.125)
+
+
+# ---------------------------------------------------------------------- storage (issue #12)
+
+def test_vertex_records_round_trip():
+    """Light vertex records (one flat array of 4-float packets) give back every field
+    bit for bit: positions, frames, spectra, integers, shape and BSDF pointers."""
+    import drjit as dr
+    from pmint.integrators.vcm import LightVertices
+
+    def as_np(x):
+        if isinstance(x, mi.Frame3f):
+            return np.concatenate([as_np(x.s), as_np(x.t), as_np(x.n)])
+        if isinstance(x, (mi.ShapePtr, mi.BSDFPtr)):
+            x = dr.reinterpret_array(mi.UInt32, x)
+        return np.array(x)
+
+    scene = load_scene("cornell-box-spheres", res=8)
+    n = 64
+    rng = np.random.default_rng(3)
+    o = mi.Point3f(*[mi.Float(v) for v in rng.uniform(-0.5, 0.5, (3, n))])
+    d = dr.normalize(mi.Vector3f(*[mi.Float(v) for v in rng.normal(size=(3, n))]))
+    si = scene.ray_intersect(mi.Ray3f(o, d))
+    valid = si.is_valid()
+    for partials in (False, True):
+        verts = LightVertices(partials)
+        verts.records.allocate(2 * n)
+        rec = {**LightVertices.record(si, si.bsdf(), partials),
+               "beta": mi.Spectrum(si.uv.x, 2.0, si.t), "dvcm": si.t * 3, "dvc": si.uv.y,
+               "dvm": -si.t, "depth": dr.arange(mi.UInt32, n) + 7}
+        slot = dr.arange(mi.UInt32, n) * 2 + 1          # every other record
+        verts.records.store(rec, slot, True)
+        verts.records.count = 2 * n
+        back = verts.load(tuple(rec), slot)
+        for k, v in rec.items():
+            assert np.array_equal(as_np(v), as_np(back[k])), k
+        # as an interaction, the stored BSDF evaluates as the original's
+        si_l, _ = verts.interaction(slot, valid)
+        v = np.array(valid)
+        assert v.sum() > n // 2
+        assert np.allclose(as_np(si_l.wi)[:, v], as_np(si.wi)[:, v], atol=1e-6)
+        wo, ctx = mi.Vector3f(0.3, 0.2, 0.9), mi.BSDFContext()
+        assert np.allclose(as_np(si.bsdf().eval(ctx, si, wo, valid)),
+                           as_np(back["bsdf"].eval(ctx, si_l, wo, valid)), rtol=1e-5, atol=1e-6)
+        # vertex i stored at slot_of[i], then a selection in reverse order: records whole
+        verts.slot_of = slot
+        i = dr.arange(mi.UInt32, n)
+        assert np.array_equal(as_np(verts.load(("depth",), i)["depth"]), as_np(rec["depth"]))
+        names = ("p", "depth", "sh_frame")
+        again = verts.select((n - 1) - i, names).load(names, (n - 1) - i)
+        for k in names:
+            assert np.array_equal(as_np(again[k]), as_np(rec[k])), k
+
+
+@pytest.mark.parametrize("mode, max_depth", [("vcm", 12), ("bpt", 12), ("vcm", 4)])
+def test_buffer_regrowth_gives_the_same_image(mode, max_depth, monkeypatch):
+    """A light vertex buffer that overflows is grown and the light pass traced again: the
+    image is the one a large enough buffer gives, and the same seed gives the same image
+    (up to the order of the light tracer's atomic adds); max_depth 4 ends the sub-paths
+    before Russian roulette."""
+    from pmint.integrators.vcm import VCM
+    scene = load_scene("pool", res=24)
+    retraced = []
+
+    def run():
+        integ = integrator(mode, max_depth=max_depth)
+        img = np.array(mi.render(scene, integrator=integ, spp=2, seed=7))
+        retraced.append(integ.stats["passes_retraced"])
+        return img
+
+    monkeypatch.setattr(VCM, "INITIAL_CAPACITY", 0.5)
+    small = run()
+    monkeypatch.setattr(VCM, "INITIAL_CAPACITY", 16)
+    large, again = run(), run()
+    assert retraced[0] >= 1 and retraced[1:] == [0, 0], retraced
+    np.testing.assert_allclose(small, large, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(again, large, rtol=1e-5, atol=1e-6)
+    assert small.mean() > 0

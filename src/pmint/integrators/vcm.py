@@ -64,6 +64,7 @@ import numpy as np
 from ..params import Params
 from ..scene_info import check_radius_precision, scene_features
 from ..search.grid import HashGrid
+from ..support import check_scene
 from ..tracing.photons import SAFETY_MAX_DEPTH
 from .common import RNG, Film, begin_render, iteration_count, plain_seed, seed_hash
 from .sppm import Partial
@@ -84,6 +85,7 @@ HEURISTICS = ("power", "balance")
 LAYERS = ("light_tracing", "connection", "merging", "unidirectional")
 # Emitter kinds of the emitter table.
 _AREA, _ENV, _DELTA_POS, _DELTA_DIR = 0, 1, 2, 3
+_NO_PIXEL = 0xFFFFFFFF
 # Seed keys of an iteration's random streams.
 _KEY_LIGHT, _KEY_EYE = 0x11A7, 0xE7E0
 
@@ -166,20 +168,163 @@ class EmitterTable:
 
 # ---------------------------------------------------------------------- light vertices
 
-class LightVertices:
-    """The stored (non-delta) light sub-path vertices of one iteration."""
-    FIELDS = ("si", "beta", "dvcm", "dvc", "dvm", "depth", "wi", "n")
+class Records:
+    """Per-vertex records of named fields stored as an array of structures: one flat
+    ``mi.Float`` array, ``stride`` floats per record (integers and pointers by their bits),
+    read and written as 4-float packets. A connection reads one random vertex: its fields
+    then come from two cache lines instead of one per field array (measured: 15 % off the
+    eye pass on the glass/mirror box)."""
 
-    def __init__(self, parts: dict | None = None):
-        parts = parts or {}
-        for f in self.FIELDS:
-            setattr(self, f, parts.get(f))
+    def __init__(self, fields: dict):
+        self.fields = dict(fields)          # name -> type
+        self.offset, k = {}, 0
+        for name, tp in self.fields.items():
+            self.offset[name] = k
+            k += _n_floats(tp)
+        self.stride = (k + 3) // 4 * 4
+        self.data = None
+        self.count = 0
 
     def __len__(self):
-        return 0 if self.depth is None else dr.width(self.depth)
+        return self.count
 
-    def gather(self, names, idx, active=True):
-        return [dr.gather(type(getattr(self, f)), getattr(self, f), idx, active) for f in names]
+    def allocate(self, n: int):
+        # Uninitialised: only the records written are read.
+        self.data = dr.empty(mi.Float, n * self.stride)
+
+    def store(self, values: dict, slot, active):
+        comps = []
+        for name, tp in self.fields.items():
+            comps += _to_floats(values[name], tp)
+        comps += [mi.Float(0.0)] * (self.stride - len(comps))
+        q = self.stride // 4
+        for c in range(q):
+            dr.scatter(self.data, mi.Vector4f(*comps[4 * c:4 * c + 4]), slot * q + c, active)
+
+    def load(self, names, idx, active=True) -> dict:
+        """The fields ``names`` of records ``idx`` (only their packets are read)."""
+        q = self.stride // 4
+        packets = {}
+        out = {}
+        for name in names:
+            tp, k = self.fields[name], self.offset[name]
+            comps = []
+            for i in range(k, k + _n_floats(tp)):
+                c = i // 4
+                if c not in packets:
+                    packets[c] = dr.gather(mi.Vector4f, self.data, idx * q + c, active)
+                comps.append(packets[c][i % 4])
+            out[name] = _from_floats(comps, tp)
+        return out
+
+    def select(self, order, names=None) -> "Records":
+        """Records ``order[i]`` at ``i`` (``dr.width(order)`` of them), cut after the last
+        packet holding a field of ``names`` (default: all fields): one kernel of packet
+        gathers and one packet scatter (a scatter per packet into one array took a kernel
+        each)."""
+        names = tuple(self.fields) if names is None else tuple(names)
+        q = self.stride // 4
+        p = max((self.offset[k] + _n_floats(self.fields[k]) + 3) // 4 for k in names)
+        out = Records({k: tp for k, tp in self.fields.items()
+                       if self.offset[k] + _n_floats(tp) <= 4 * p})
+        n = dr.width(order)
+        k = dr.arange(mi.UInt32, n * p)
+        src = dr.gather(mi.UInt32, order, k // p) * q + k % p
+        out.data = dr.empty(mi.Float, n * out.stride)
+        dr.scatter(out.data, dr.gather(mi.Vector4f, self.data, src), k)
+        out.count = n
+        dr.eval(out.data)
+        return out
+
+
+def _n_floats(tp) -> int:
+    if tp is mi.Frame3f:
+        return 9
+    return dr.size_v(tp) if dr.size_v(tp) > 0 else 1
+
+
+def _to_floats(value, tp) -> list:
+    if tp is mi.Frame3f:
+        return [value.s[i] for i in range(3)] + [value.t[i] for i in range(3)] + \
+            [value.n[i] for i in range(3)]
+    if dr.size_v(tp) > 0:
+        return [mi.Float(value[i]) for i in range(dr.size_v(tp))]
+    if tp is mi.Float:
+        return [mi.Float(value)]
+    bits = value if tp is mi.UInt32 else dr.reinterpret_array(mi.UInt32, value)
+    return [dr.reinterpret_array(mi.Float, mi.UInt32(bits))]
+
+
+def _from_floats(comps, tp):
+    if tp is mi.Frame3f:
+        return mi.Frame3f(mi.Vector3f(*comps[0:3]), mi.Vector3f(*comps[3:6]),
+                          mi.Vector3f(*comps[6:9]))
+    if dr.size_v(tp) > 0:
+        return tp(*comps)
+    if tp is mi.Float:
+        return comps[0]
+    bits = dr.reinterpret_array(mi.UInt32, comps[0])
+    return bits if tp is mi.UInt32 else dr.reinterpret_array(tp, bits)
+
+
+class LightVertices:
+    """The stored (non-delta) light sub-path vertices of one iteration: per vertex a compact
+    record (:class:`Records`) of what a connection's BSDF evaluation and the MIS weights
+    read, not a whole SurfaceInteraction3f (storing one, 44 words with its derivatives,
+    took a third of the light pass). ``wi`` is in world space (merging reads it so;
+    connections take it to the shading frame). ``dp_du``, ``dp_dv`` are kept only for
+    scenes whose BSDFs read them (bump and normal maps)."""
+    GEOMETRY = ("p", "n", "sh_frame", "uv", "wi", "shape", "prim_index")
+    PARTIALS = ("dp_du", "dp_dv")
+
+    def __init__(self, partials: bool = False):
+        # What merging reads first (the first four packets, in RGB and mono), then the rest.
+        t = {"wi": mi.Vector3f, "n": mi.Normal3f, "p": mi.Point3f, "beta": mi.Spectrum,
+             "dvcm": mi.Float, "dvm": mi.Float, "depth": mi.UInt32, "dvc": mi.Float,
+             "sh_frame": mi.Frame3f, "uv": mi.Point2f, "shape": mi.ShapePtr,
+             "prim_index": mi.UInt32, "bsdf": mi.BSDFPtr}
+        if partials:
+            t["dp_du"] = t["dp_dv"] = mi.Vector3f
+        self.records = Records(t)
+        self.partials = partials
+        #: Where vertex i (in (path, depth) order) is stored; None: at i.
+        self.slot_of = None
+
+    def __len__(self):
+        return len(self.records)
+
+    @staticmethod
+    def record(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, partials: bool) -> dict:
+        """The geometric part of a vertex's record, from its interaction (and its BSDF:
+        stored, not looked up again through the shape by every connection)."""
+        rec = {"p": si.p, "n": si.n, "sh_frame": si.sh_frame, "uv": si.uv, "bsdf": bsdf,
+               "wi": si.to_world(si.wi), "shape": si.shape, "prim_index": si.prim_index}
+        if partials:
+            rec["dp_du"], rec["dp_dv"] = si.dp_du, si.dp_dv
+        return rec
+
+    def load(self, names, idx, active=True) -> dict:
+        """The fields ``names`` of vertices ``idx`` (in (path, depth) order)."""
+        if self.slot_of is not None:
+            idx = dr.gather(mi.UInt32, self.slot_of, idx, active)
+        return self.records.load(names, idx, active)
+
+    def select(self, order, names) -> Records:
+        """The fields ``names`` of vertices ``order[i]`` as records ``i``."""
+        if self.slot_of is not None:
+            order = dr.gather(mi.UInt32, self.slot_of, order)
+        return self.records.select(order, names)
+
+    def interaction(self, idx, active=True, extra=()):
+        """Vertices ``idx`` as surface interactions (what their BSDFs read), and the fields
+        ``extra`` of their records."""
+        names = self.GEOMETRY + (self.PARTIALS if self.partials else ())
+        rec = self.load(names + tuple(extra), idx, active)
+        si = dr.zeros(mi.SurfaceInteraction3f)
+        for name in names:
+            setattr(si, name, rec[name])
+        si.wi = si.to_local(si.wi)
+        return si, rec
 
 
 # ---------------------------------------------------------------------- the integrator
@@ -274,11 +419,14 @@ class VCM(mi.SamplingIntegrator):
     """
     NAME = "vcm"
     DEFAULT_MODE = "vcm"
+    #: First size of the light vertex buffer, per light path; it grows (the light pass is
+    #: traced again) when it overflows.
+    INITIAL_CAPACITY = 4
 
     def __init__(self, props=None):
         props = mi.Properties() if props is None else props
         super().__init__(props)
-        p = Params(props, self.NAME)
+        p = Params(props, self.NAME, legacy=True)   # + Mitsuba 0.6 names
         self.mode = p.choice("mode", self.DEFAULT_MODE, MODES)
         self.max_depth = p.int("max_depth", -1, 1, allow_infinite=True)
         self.rr_depth = p.int("rr_depth", 5, 1)
@@ -354,6 +502,7 @@ class VCM(mi.SamplingIntegrator):
 
     # ------------------------------------------------------------------ the loop
     def _run(self, scene, film: Film, seed: int, first: int, n_max: int | None):
+        check_scene(scene, film.sensor, self.NAME)
         self._check_sensor(film.sensor)
         t0 = time.perf_counter()
         deadline = t0 + self.timeout if self.timeout > 0 else None
@@ -366,13 +515,18 @@ class VCM(mi.SamplingIntegrator):
         self._emitters = EmitterTable(scene, feat.radius * 1.01, feat.center, self._unit) \
             if feat.n_emitters else None
         self._table_size = None
-        self._capacity = None
+        if getattr(self, "_buffer_for", None) != n_light:
+            # (kept from an earlier render of as many paths: no pass traced twice)
+            self._capacity = None
+            self._buffer_for = n_light
+        self._partials = _reads_uv_partials(scene)
         nch = dr.size_v(mi.Spectrum)
         acc = {k: dr.zeros(mi.Spectrum, n_px) for k in ("sum", "sq", *LAYERS)}
         for v in acc.values():
             dr.make_opaque(v)
         times, done, stopped_by = [], 0, "iterations"
-        counts = {"light_vertices": 0, "paths_capped": 0, "nonfinite_dropped": 0}
+        counts = {"light_vertices": 0, "paths_capped": 0, "nonfinite_dropped": 0,
+                  "passes_retraced": 0}
         while n_max is None or done < n_max:
             t_it = time.perf_counter()
             it = first + done
@@ -460,11 +614,12 @@ class VCM(mi.SamplingIntegrator):
         if self.c_vm and len(verts):
             if self._table_size is None:
                 self._table_size = max(2 * len(verts), 1024)
-            grid = HashGrid(verts.si.p, 2.0 * r, table_size=self._table_size)
-            names = ("beta", "dvcm", "dvm", "depth", "wi", "n")
-            self._sorted = {k: grid.permute(getattr(verts, k)) for k in names}
-            self._sorted["p"] = grid.sorted_positions
-            dr.eval(*self._sorted.values())
+            all_verts = dr.arange(mi.UInt32, len(verts))
+            grid = HashGrid(verts.load(("p",), all_verts)["p"], 2.0 * r,
+                            table_size=self._table_size)
+            # What merging reads, in the grid's order (a cell's vertices are contiguous).
+            merge_fields = ("wi", "n", "p", "beta", "dvcm", "dvm", "depth")
+            self._sorted = verts.select(grid.order, merge_fields)
         # (in lt mode too: its eye paths see the emitters directly)
         self._eye_pass(scene, film, seed_hash(seed, it, _KEY_EYE), it, seed, verts, grid, layers)
         counts["light_vertices"] += len(verts)
@@ -530,21 +685,23 @@ class VCM(mi.SamplingIntegrator):
 
     def _light_pass(self, scene, film, seed, n_light, layers, counts) -> LightVertices:
         """Trace the light sub-paths as ONE symbolic loop: connect each non-delta vertex to
-        the camera (light tracing, splatted into the image) and store it.
+        the camera (light tracing, splatted into the image after the loop) and store it.
 
         Vertices go to a preallocated buffer through an atomic counter; when it overflows,
         the pass is traced again with a larger buffer (its random numbers depend only on
-        the seed, so it is the same pass). The stored vertices are then sorted by (path,
-        depth): the counter's order depends on thread timing, and the light vertex cache
+        the seed, so it is the same pass). The stored vertices are then put in (path, depth)
+        order, each path's at the prefix sum of the vertex counts of the paths before it (no
+        sort): the counter's order depends on thread timing, and the light vertex cache
         must not, or a re-run of an iteration would not reproduce it."""
         store = bool(self.c_vc or self.c_vm)
-        cap = self._capacity or 4 * n_light
+        cap = self._capacity or math.ceil(self.INITIAL_CAPACITY * n_light)
         for _attempt in range(4):
             verts, n_stored, capped = self._trace_light(scene, film, seed, n_light, layers,
                                                         store, cap)
             if n_stored <= cap:
                 break
             cap = int(n_stored * 1.25) + 16
+            counts["passes_retraced"] += 1
             log.debug("%s: light vertex buffer grown to %d", self.NAME, cap)
             layers["light_tracing"] = dr.zeros(mi.Spectrum, film.n_pixels)
             dr.make_opaque(layers["light_tracing"])
@@ -576,14 +733,13 @@ class VCM(mi.SamplingIntegrator):
         counter = dr.zeros(mi.UInt32, 1)
         dr.make_opaque(counter)
         if store:
-            # Uninitialised (only the first n_stored entries are read): a memset of a few
-            # hundred thousand interactions cost more than the sort.
-            buf = {"si": dr.empty(mi.SurfaceInteraction3f, cap), "beta": dr.empty(mi.Spectrum, cap),
-                   "dvcm": dr.empty(mi.Float, cap), "dvc": dr.empty(mi.Float, cap),
-                   "dvm": dr.empty(mi.Float, cap), "key": dr.empty(mi.UInt32, cap)}
+            buf = LightVertices(self._partials)
+            buf.records.allocate(cap)
+            path_of, rank_of = dr.empty(mi.UInt32, cap), dr.empty(mi.UInt32, cap)
+            splats = dr.empty(mi.Float, 4 * cap)    # light tracing: value, pixel
         cap_op = dr.opaque(mi.UInt32, cap)
 
-        def body(depth, active, capped, ray, beta, dvcm, dvc, dvm, pid, pcg, prev_p):
+        def body(depth, active, capped, ray, beta, dvcm, dvc, dvm, pid, n_path, pcg, prev_p):
             r = RNG.__new__(RNG)
             r.pcg = pcg
             si = scene.ray_intersect(ray, active)
@@ -603,12 +759,12 @@ class VCM(mi.SamplingIntegrator):
             if store:
                 slot = dr.scatter_inc(counter, mi.UInt32(0), smooth)
                 ok = smooth & (slot < cap_op)
-                dr.scatter(buf["si"], si, slot, ok)
-                dr.scatter(buf["beta"], beta, slot, ok)
-                dr.scatter(buf["dvcm"], dvcm, slot, ok)
-                dr.scatter(buf["dvc"], dvc, slot, ok)
-                dr.scatter(buf["dvm"], dvm, slot, ok)
-                dr.scatter(buf["key"], pid * 1024 + dr.minimum(depth, 1023), slot, ok)
+                rec = {**LightVertices.record(si, bsdf, self._partials), "beta": beta, "dvcm": dvcm,
+                       "dvc": dvc, "dvm": dvm, "depth": depth}
+                buf.records.store(rec, slot, ok)
+                dr.scatter(path_of, pid, slot, ok)
+                dr.scatter(rank_of, n_path, slot, ok)
+                n_path = dr.select(ok, n_path + 1, n_path)
             # ---------------------- connect to the camera (light tracing, eq. 46)
             if do_lt:
                 cam = mi.Bool(smooth)
@@ -627,7 +783,7 @@ class VCM(mi.SamplingIntegrator):
                 else:
                     si_rev = mi.SurfaceInteraction3f(si)
                     si_rev.wi = wo
-                    pdf_rev = bsdf.pdf(ctx, si_rev, si.wi, cam)
+                    pdf_rev = bsdf.pdf(ctx, si_rev, si.wi, cam & (dvc > 0))
                     cam_pdf_a = w_sens[0] * f["n_px"] * cos_l * f["L2"]
                     w_light = mis(cam_pdf_a / f["n_light"]) * (
                         f["vm"] + dvcm * self.c_vc + dvc * mis(pdf_rev))
@@ -636,39 +792,58 @@ class VCM(mi.SamplingIntegrator):
                 cam &= dr.all(dr.isfinite(value), axis=0) & (dr.max(value, axis=0) > 0)
                 vis = cam & ~scene.ray_test(si.spawn_ray_to(ds.p), cam)
                 pidx = mi.UInt32(pix.y) * w_img + mi.UInt32(pix.x)
-                _add_at(light_img, value, pidx, vis)
+                if store:
+                    # Kept with the vertex and added to the image after the loop: random
+                    # atomic adds inside it measured slower than a packet store and one
+                    # kernel of adds.
+                    c = [value[i] for i in range(dr.size_v(mi.Spectrum))]
+                    c += [mi.Float(0.0)] * (3 - len(c))
+                    no_pixel = dr.select(vis, pidx, _NO_PIXEL)
+                    dr.scatter(splats, mi.Vector4f(*c, dr.reinterpret_array(mi.Float, no_pixel)),
+                               slot, ok)
+                else:
+                    _add_at(light_img, value, pidx, vis)
             # ---------------------- continue (eq. 34-36, the part known at scattering)
             go = valid & (depth < max_d)
             capped |= valid & (depth >= max_d) & (md == -1)
             alive, ray, beta, dvcm, dvc, dvm, prev_p = self._scatter(
                 si, bsdf, ctx, r, go, depth >= rr_depth, True, ray, beta, dvcm, dvc, dvm, prev_p)
-            return depth + 1, alive, capped, ray, beta, dvcm, dvc, dvm, pid, pcg, prev_p
+            return depth + 1, alive, capped, ray, beta, dvcm, dvc, dvm, pid, n_path, pcg, prev_p
 
         state = (dr.full(mi.UInt32, 1, n_light), mi.Bool(active), dr.zeros(mi.Bool, n_light),
                  mi.Ray3f(ray), mi.Spectrum(beta), mi.Float(dvcm), mi.Float(dvc), mi.Float(dvm),
-                 dr.arange(mi.UInt32, n_light), rng.pcg, mi.Point3f(origin))
-        out = dr.while_loop(state, lambda depth, active, *rest: active, body,
-                            labels=("depth", "active", "capped", "ray", "beta", "dvcm", "dvc",
-                                    "dvm", "pid", "pcg", "prev_p"),
-                            label="pmint.vcm.light_path")
-        n_capped = dr.count(out[2])
-        dr.eval(light_img, counter, n_capped, *(buf.values() if store else ()))
+                 dr.arange(mi.UInt32, n_light), dr.zeros(mi.UInt32, n_light), rng.pcg,
+                 mi.Point3f(origin))
+        out = _loop(state, body, ("depth", "active", "capped", "ray", "beta", "dvcm", "dvc",
+                                  "dvm", "pid", "n_path", "pcg", "prev_p"),
+                    "pmint.vcm.light_path")
+        capped, stored_per_path = out[2], out[9]
+        dr.eval(light_img, counter, capped, *((buf.records.data, path_of, rank_of,
+                                               stored_per_path, splats) if store else ()))
+        n_capped = dr.count(capped)
         n_stored = int(counter[0])
+        if store and do_lt and 0 < n_stored <= cap:
+            sp = dr.gather(mi.Vector4f, splats, dr.arange(mi.UInt32, n_stored))
+            pixel = dr.reinterpret_array(mi.UInt32, sp.w)
+            _add_at(light_img, mi.Spectrum(*[sp[i] for i in range(dr.size_v(mi.Spectrum))]),
+                    pixel, pixel != _NO_PIXEL)
+            dr.eval(light_img)
         if not store or n_stored == 0 or n_stored > cap:
             return LightVertices(), n_stored if store else 0, int(n_capped[0])
-        # Sorted by (path, depth); the first n_stored entries (an opaque count: it changes
-        # every iteration, and a literal would compile new kernels).
+        # In (path, depth) order: path l's vertices from the prefix sum of the vertices per
+        # path, each at its rank on the path; the records stay where the counter put them
+        # (moving them measured 0.15 path samples), found through slot_of. The first
+        # n_stored entries (an opaque count: it changes every iteration, and a literal would
+        # compile new kernels).
         idx = dr.arange(mi.UInt32, n_stored)
-        keys = dr.gather(mi.UInt32, buf["key"], idx)
-        order = dr.gather(mi.UInt32, idx, dr.argsort(keys))
-        g = lambda x: dr.gather(type(x), x, order)
-        si = g(buf["si"])
-        verts = LightVertices({"si": si, "beta": g(buf["beta"]), "dvcm": g(buf["dvcm"]),
-                               "dvc": g(buf["dvc"]), "dvm": g(buf["dvm"]),
-                               "depth": g(buf["key"]) & 1023, "wi": si.to_world(si.wi),
-                               "n": si.n})
-        dr.eval(verts.si, verts.beta, verts.dvcm, verts.dvc, verts.dvm, verts.depth, verts.wi)
-        return verts, n_stored, int(n_capped[0])
+        first = dr.prefix_sum(stored_per_path)
+        rank = dr.gather(mi.UInt32, first, dr.gather(mi.UInt32, path_of, idx)) + \
+            dr.gather(mi.UInt32, rank_of, idx)
+        buf.slot_of = dr.empty(mi.UInt32, n_stored)
+        dr.scatter(buf.slot_of, idx, rank)
+        buf.records.count = n_stored
+        dr.eval(buf.slot_of)
+        return buf, n_stored, int(n_capped[0])
 
     def _scatter(self, si, bsdf, ctx, r, go, rr_on, light, ray, beta, dvcm, dvc, dvm, prev_p):
         """Continue a sub-path from ``si`` by BSDF sampling, with Russian roulette after
@@ -804,7 +979,8 @@ class VCM(mi.SamplingIntegrator):
                     # the light for a third of the iteration's time). The draw is shared by
                     # each 16 consecutive pixels (one SIMD packet of lanes), so whole
                     # packets skip the query: a per-lane draw saved nothing, a packet loops
-                    # as long as its longest lane.
+                    # as long as its longest lane. (Tried: storing the merging vertices and
+                    # querying them in a separate kernel, in grid order: 10-25 % slower.)
                     u = u_group + dr.opaque(mi.Float, 0.6180339887) * mi.Float(t)
                     u = u - dr.floor(u)          # a Weyl rotation per vertex: uniform
                     q_m = dr.select(dvcm == 0, 1.0, rate)
@@ -820,10 +996,8 @@ class VCM(mi.SamplingIntegrator):
                  mi.Spectrum(beta0), mis(f["n_light"] / dr.maximum(cam_pdf_w, 1e-30)),  # eq. 31
                  dr.zeros(mi.Float, n_px), dr.zeros(mi.Float, n_px), mi.Point3f(ray0.o),
                  rng.pcg, mi.Spectrum(zero), mi.Spectrum(zero), mi.Spectrum(zero))
-        out = dr.while_loop(state, lambda t, active, *rest: active, body,
-                            labels=("t", "active", "ray", "beta", "dvcm", "dvc", "dvm",
-                                    "prev_p", "pcg", "L_uni", "L_conn", "L_vm"),
-                            label="pmint.vcm.eye_path")
+        out = _loop(state, body, ("t", "active", "ray", "beta", "dvcm", "dvc", "dvm", "prev_p",
+                                  "pcg", "L_uni", "L_conn", "L_vm"), "pmint.vcm.eye_path")
         L_uni, L_conn, L_vm = out[9:]
         layers["unidirectional"] = layers["unidirectional"] + L_uni
         layers["connection"] = layers["connection"] + L_conn
@@ -839,7 +1013,7 @@ class VCM(mi.SamplingIntegrator):
         f_e, pdf_fwd = bsdf.eval_pdf(ctx, si, wo, ok)
         si_rev = mi.SurfaceInteraction3f(si)
         si_rev.wi = wo
-        pdf_rev = bsdf.pdf(ctx, si_rev, si.wi, ok)
+        pdf_rev = bsdf.pdf(ctx, si_rev, si.wi, ok & (dvc > 0))    # (dVC = 0 at the first vertex)
         kind, pick, pos_pdf, dir_pdf = em.get(em.index(ds.emitter), ok)
         is_area = kind == _AREA
         is_env = kind == _ENV
@@ -866,8 +1040,8 @@ class VCM(mi.SamplingIntegrator):
         nv = dr.opaque(mi.UInt32, n_verts)      # opaque: the cache size changes every iteration
         j = dr.minimum(mi.UInt32(rng.next_1d() * mi.Float(nv)), nv - 1)
         ok = mi.Bool(smooth)
-        si_l, beta_l, dvcm_l, dvc_l, depth_l = verts.gather(
-            ("si", "beta", "dvcm", "dvc", "depth"), j, ok)
+        si_l, rec = verts.interaction(j, ok, ("beta", "dvcm", "dvc", "depth", "bsdf"))
+        beta_l, dvcm_l, dvc_l, depth_l = rec["beta"], rec["dvcm"], rec["dvc"], rec["depth"]
         if self.max_depth != -1:
             ok &= t_op + depth_l + 1 <= dr.opaque(mi.UInt32, self.max_depth)
         d = si_l.p - si.p
@@ -879,13 +1053,13 @@ class VCM(mi.SamplingIntegrator):
         f_e, pdf_e = bsdf.eval_pdf(ctx, si, wo_e, ok)
         si_er = mi.SurfaceInteraction3f(si)
         si_er.wi = wo_e
-        pdf_e_rev = bsdf.pdf(ctx, si_er, si.wi, ok)
-        bsdf_l = si_l.bsdf()
+        pdf_e_rev = bsdf.pdf(ctx, si_er, si.wi, ok & (dvc > 0))   # (only multiplies dVC)
+        bsdf_l = rec["bsdf"]
         wo_l = si_l.to_local(-dirv)
         f_l, pdf_l = bsdf_l.eval_pdf(ctx_l, si_l, wo_l, ok)
         si_lr = mi.SurfaceInteraction3f(si_l)
         si_lr.wi = wo_l
-        pdf_l_rev = bsdf_l.pdf(ctx_l, si_lr, si_l.wi, ok)
+        pdf_l_rev = bsdf_l.pdf(ctx_l, si_lr, si_l.wi, ok & (dvc_l > 0))
         cos_e = dr.abs(dr.dot(si.n, dirv))
         cos_l = dr.abs(dr.dot(si_l.n, dirv))
         # Nearly in either surface's plane: the shadow ray grazes the surface and misses it
@@ -912,19 +1086,16 @@ class VCM(mi.SamplingIntegrator):
         limit = None if self.max_depth == -1 else dr.opaque(mi.UInt32, self.max_depth) - t_op
 
         def term(i, d2, mask):
-            wi_l = dr.gather(mi.Vector3f, s["wi"], i, mask)
+            rec = s.load(("wi", "n", "p", "beta", "dvcm", "dvm", "depth"), i, mask)
+            wi_l = rec["wi"]
             ok = mask & (dr.dot(wi_l, si.n) * view_side > 0)
             # Convex edges (as pmint.estimators.photon_term): a vertex on the inside of an
             # adjacent face passes the side test; it lies behind the viewer's tangent plane
             # and faces another way (a light in a closed box leaked round its edges).
-            n_l = dr.gather(mi.Normal3f, s["n"], i, mask)
-            x_l = dr.gather(mi.Point3f, s["p"], i, mask)
-            ok &= (dr.dot(n_l, n_view) >= 0.5) | (dr.dot(x_l - si.p, n_view) >= 0.0)
+            ok &= (dr.dot(rec["n"], n_view) >= 0.5) | (dr.dot(rec["p"] - si.p, n_view) >= 0.0)
             if limit is not None:
-                ok &= dr.gather(mi.UInt32, s["depth"], i, mask) <= limit
-            beta_l = dr.gather(mi.Spectrum, s["beta"], i, ok)
-            dvcm_l = dr.gather(mi.Float, s["dvcm"], i, ok)
-            dvm_l = dr.gather(mi.Float, s["dvm"], i, ok)
+                ok &= rec["depth"] <= limit
+            beta_l, dvcm_l, dvm_l = rec["beta"], rec["dvcm"], rec["dvm"]
             wo = si.to_local(wi_l)
             f_e, pdf_e = bsdf.eval_pdf(ctx, si, wo, ok)
             si_r = mi.SurfaceInteraction3f(si)
@@ -1000,6 +1171,28 @@ def _rgb(value):
     if mi.is_monochromatic:
         return [value[0]] * 3
     return [value[0], value[1], value[2]]
+
+
+def _reads_uv_partials(scene) -> bool:
+    """Whether a BSDF of the scene reads dp_du, dp_dv (bump and normal maps: light vertices
+    then store them)."""
+    names = " ".join(str(s.bsdf()) for s in scene.shapes() if s.bsdf() is not None)
+    return "BumpMap" in names or "NormalMap" in names
+
+
+def _loop(state, body, labels, label):
+    """``dr.while_loop`` over ``state`` while its second entry (the active mask) holds,
+    without Dr.Jit's loop optimisation (constant propagation, loop-invariant state), which
+    traces every body twice: the bodies' tracing was a tenth of an iteration. Evaluate the
+    outputs needed in one ``dr.eval`` (a body with scatter_inc cannot run twice).
+
+    (Tried: a second kernel over the lanes still alive after Russian roulette begins,
+    compacted, against the packets that carry a few live lanes through the last bounces:
+    2 to 12 % slower on the three benchmark scenes with two threads; the sync between the
+    kernels cost more than the tail.)"""
+    with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False):
+        return dr.while_loop(state, lambda depth, active, *rest: active, body, labels=labels,
+                             label=label)
 
 
 def _add_at(target, value, index, active):

@@ -1,0 +1,172 @@
+"""Speed of one ``vcm`` / ``bdpt`` iteration against Mitsuba's ``path`` at 1 spp (issue #12).
+
+Run:  python bench/bench_speed.py [--res 256] [--max-depth 10] [--repeats 7]
+                                  [--scenes cornell-box,cornell-box-spheres,pool]
+                                  [--integrators vcm,bdpt] [--kernels 6] [--baseline REV]
+                                  [--variant llvm_ad_rgb]
+
+``--baseline REV`` also times ``src/pmint/integrators/vcm.py`` as it was at git revision REV
+(registered as ``vcm@REV``, ``bdpt@REV``), in the same process and taking turns: a
+before/after comparison under the same load.
+
+For each scene, in this one process: Mitsuba's C++ ``path`` at 1 spp and one iteration of
+each pmint integrator, all at the same resolution and max_depth. Each is rendered twice
+untimed first (kernel compilation), then ``--repeats`` times with the integrators taking
+turns (a change of the machine's load hits them alike); the median wall time of a
+``mi.render(spp=1)`` and of the iteration inside it (pmint's ``stats``: without the
+render's set-up and development) are reported, and the medians of the per-turn ratios to
+path's render: of the iteration, of the whole render and of the render's CPU (process) time,
+the figure least sensitive to other processes on the machine. The targets of issue #12
+(vcm <= 3x path, bdpt <= 2.5x path) are for the iteration.
+
+Then the per-kernel breakdown of one more render of each, from Dr.Jit's kernel history:
+the largest kernels (time in ms, lanes, IR operations) and the rest summed, so the reader
+sees where an iteration's time goes. The machine's load average is printed: under load,
+read the ratios (measured interleaved), not the absolute times.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
+try:  # Sets DRJIT_LIBLLVM_PATH to a working LLVM before drjit loads.
+    import _pmint_llvm  # noqa: F401
+except ImportError:
+    pass
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+TARGETS = {"vcm": 3.0, "bdpt": 2.5}
+
+
+def load_avg() -> str:
+    try:
+        return "load average %.2f %.2f %.2f" % os.getloadavg()
+    except OSError:
+        return "load average unknown"
+
+
+def timed_render(mi, dr, scene, integ, seed):
+    """(wall, CPU, iteration) seconds of one render at 1 spp / one iteration; the last is
+    the iteration alone for pmint's integrators (their ``stats``: without the render's
+    set-up and development), the render's wall time for Mitsuba's."""
+    dr.sync_thread()
+    t, c = time.perf_counter(), time.process_time()
+    mi.render(scene, integrator=integ, spp=1, seed=seed)
+    dr.sync_thread()
+    wall, cpu = time.perf_counter() - t, time.process_time() - c
+    stats = getattr(integ, "stats", None)
+    return wall, cpu, stats["iteration_times_s"][-1] if stats else wall
+
+
+def breakdown(mi, dr, scene, integ, top):
+    """(total ms of kernels, launches, [(ms, lanes, ops)] of the ``top`` largest)."""
+    dr.kernel_history()                       # clear
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        mi.render(scene, integrator=integ, spp=1, seed=99)
+        dr.sync_thread()
+        hist = dr.kernel_history()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    jit = [k for k in hist if k["type"] == dr.KernelType.JIT]
+    other = [k for k in hist if k["type"] != dr.KernelType.JIT]
+    rows = sorted(((k["execution_time"], k["size"], k.get("operation_count", 0),
+                    k.get("cache_hit", True)) for k in jit), reverse=True)
+    total = sum(r[0] for r in rows) + sum(k.get("execution_time", 0.0) for k in other)
+    return total, len(hist), rows[:top], sum(r[0] for r in rows[top:]), \
+        sum(k.get("execution_time", 0.0) for k in other), sum(not r[3] for r in rows)
+
+
+def register_baseline(mi, rev: str) -> list[str]:
+    """vcm.py at git revision ``rev`` as the plugins ``vcm@rev`` and ``bdpt@rev``."""
+    import subprocess
+    import types
+    src = subprocess.run(["git", "-C", ROOT, "show", f"{rev}:src/pmint/integrators/vcm.py"],
+                         check=True, capture_output=True, text=True).stdout
+    # Its relative imports, made absolute (it is not loaded as a package module).
+    src = src.replace("from ..", "from pmint.").replace("from .", "from pmint.integrators.")
+    mod = types.ModuleType(f"vcm_at_{rev}")
+    exec(compile(src, f"vcm.py@{rev}", "exec"), mod.__dict__)
+    names = []
+    for base in (mod.VCM, mod.BDPT):
+        name = f"{base.NAME}@{rev}"
+        mi.register_integrator(name, lambda props, base=base: base(props))
+        names.append(name)
+    return names
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--res", type=int, default=256)
+    ap.add_argument("--max-depth", type=int, default=10)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--scenes", default="cornell-box,cornell-box-spheres,pool")
+    ap.add_argument("--integrators", default="vcm,bdpt")
+    ap.add_argument("--kernels", type=int, default=6, help="largest kernels listed (0: none)")
+    ap.add_argument("--baseline", default="", help="git revision of vcm.py to time as well")
+    ap.add_argument("--variant", default="llvm_ad_rgb")
+    args = ap.parse_args()
+    import pmint  # noqa: F401
+    import mitsuba as mi
+    import drjit as dr
+    mi.set_variant(args.variant)
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    from render_utils import load_scene
+    from pmint.machine import machine_line
+    print(f"pmint bench_speed on {machine_line()}, {platform.python_version()}, {args.variant}, "
+          f"{args.res}x{args.res}, max_depth {args.max_depth}, median of {args.repeats}; "
+          f"{load_avg()}")
+    names = ["path"] + (register_baseline(mi, args.baseline) if args.baseline else []) + \
+        [n for n in args.integrators.split(",") if n]
+    summary = []
+    for name in args.scenes.split(","):
+        scene = load_scene(name, res=args.res, max_depth=str(args.max_depth))
+        integ = {n: mi.load_dict({"type": n, "max_depth": args.max_depth}) for n in names}
+        for n in names:                                     # compile
+            for s in range(2):
+                timed_render(mi, dr, scene, integ[n], 1000 + s)
+        times = {n: [] for n in names}
+        cpu = {n: [] for n in names}
+        iters = {n: [] for n in names}
+        for rep in range(args.repeats):
+            for n in names:
+                w, c, i = timed_render(mi, dr, scene, integ[n], rep)
+                times[n].append(w)
+                cpu[n].append(c)
+                iters[n].append(i)
+        # Ratios per repeat (the integrators took turns), then their median.
+        rel = lambda x, n: statistics.median(a / b for a, b in zip(x[n], x["path"]))
+        print(f"\n== {name}  ({load_avg()})")
+        print(f"  {'':10s} {'iter ms':>8s} {'[min-max]':>16s} {'iter/path':>10s} "
+              f"{'render/path':>12s} {'CPU/path':>9s}")
+        for n in names:
+            target = TARGETS.get(getattr(integ[n], "NAME", n))
+            tgt = f"  (target <= {target:g}x)" if target else ""
+            spread = f"[{min(iters[n]) * 1e3:.1f}-{max(iters[n]) * 1e3:.1f}]"
+            r_it, r_w, r_c = rel(iters, n), rel(times, n), rel(cpu, n)
+            print(f"  {n:10s} {statistics.median(iters[n]) * 1e3:8.1f} {spread:>16s} "
+                  f"{r_it:9.2f}x {r_w:11.2f}x {r_c:8.2f}x{tgt}")
+            if n != "path":
+                summary.append((name, n, r_it, r_w, r_c, target))
+        if args.kernels:
+            for n in names:
+                total, launches, rows, rest, other, compiled = breakdown(
+                    mi, dr, scene, integ[n], args.kernels)
+                print(f"  -- {n}: {launches} launches, kernels {total:.1f} ms"
+                      + (f" ({compiled} compiled!)" if compiled else ""))
+                for ms, size, ops, _ in rows:
+                    print(f"       {ms:8.2f} ms  {size:9d} lanes  {ops:6d} ops")
+                print(f"       {rest:8.2f} ms  the other JIT kernels; {other:.2f} ms non-JIT")
+    print(f"\n== ratios to path at 1 spp: iteration, whole render, render CPU ({load_avg()})")
+    for name, n, r_it, r_w, r_c, target in summary:
+        ok = "" if target is None else "  ok" if r_it <= target else "  over target"
+        print(f"  {name:22s} {n:10s} {r_it:5.2f}x {r_w:5.2f}x {r_c:5.2f}x{ok}")
+
+
+if __name__ == "__main__":
+    main()
