@@ -273,3 +273,79 @@ def test_global_mode_two_runs_equal_one_longer_run():
     # The test has power: the images differ by noise only, and noise is what the variance says.
     z = res.z[np.isfinite(res.z)]
     assert 0.3 < z.std() < 1.5, z.std()
+
+
+# ---------------------------------------------------------------------- accumulator precision
+
+def _replay_pixel_state(dtype, direct, phi, M, r0, alpha):
+    """PixelState.update and .radiance in numpy with ``dtype`` (the papers' rule)."""
+    N = np.zeros(direct.shape[1], dtype)
+    R = np.full(direct.shape[1], r0, dtype)
+    tau = np.zeros_like(direct[0], dtype=dtype)
+    dsum = np.zeros_like(direct[0], dtype=dtype)
+    a = dtype(alpha)
+    for i in range(len(M)):
+        m = M[i].astype(dtype)
+        N_new = N + a * m
+        ratio = np.where(m > 0, N_new / np.maximum(N + m, dtype(1e-30)), dtype(1))
+        R = R * np.minimum(np.sqrt(ratio), dtype(1))
+        tau = (tau + phi[i].astype(dtype)) * ratio
+        N = N_new
+        dsum = dsum + direct[i].astype(dtype)
+    n = dtype(len(M))
+    return dsum / n + tau / (n * dtype(np.pi) * R * R)
+
+
+def test_accumulators_keep_precision():
+    """SPPM's per-pixel N, R, τ and direct sum over 20 000 iterations match a float64 replay
+    to 1e-9, where float32 state (the accumulators before issue 16) drifts by > 1e-5: PPM's
+    fixed visible points under a point light add the same direct light every iteration, and
+    sums of equal addends in float32 drift systematically (the ulp of the sum grows, each
+    rounding goes the same way)."""
+    from pmint.integrators.sppm import PixelState
+    rng = np.random.default_rng(7)
+    n_px, iters, alpha, r0 = 16, 20_000, 2.0 / 3.0, 0.05
+    direct = np.broadcast_to(rng.uniform(0.05, 0.3, (1, n_px)).astype(np.float32),
+                             (iters, n_px))                               # the same each time
+    M = rng.poisson(30, (iters, n_px)).astype(np.float32)
+    phi = (M * rng.uniform(0.5, 1.5, (iters, n_px)) * 1e-3).astype(np.float32)
+    state = PixelState.new(n_px, r0)
+    for i in range(iters):
+        d = mi.Float(direct[i])
+        state.update(mi.Spectrum(d, d, d), mi.Spectrum(mi.Float(phi[i])), mi.Float(M[i]), alpha)
+    got = np.array(state.radiance(iters))[0]
+    ref64 = _replay_pixel_state(np.float64, direct, phi, M, r0, alpha)
+    ref32 = _replay_pixel_state(np.float32, direct, phi, M, r0, alpha)
+    drift32 = np.abs(ref32 / ref64 - 1).max()
+    assert drift32 > 1e-5, drift32           # float32 state would fail the bound below
+    # The result is float32 (one rounding, 6e-8) of float64 state.
+    assert np.abs(got / ref64 - 1).max() < 1e-6, np.abs(got / ref64 - 1).max()
+
+
+def test_global_mode_sums_are_float64():
+    """Global mode's Σx and Σx² per pixel are float64 while iterating, like the Partial they
+    become (merging Partials adds float64 numpy arrays)."""
+    scene = load_scene("cornell-box", res=4)
+    integ = sppm(photon_count=1000, radius_mode="global", iterations=3)
+    mi.render(scene, integrator=integ)
+    assert integ.partial.sum.dtype == np.float64 and integ.partial.count == 3
+
+
+def test_merging_many_partials_keeps_precision():
+    """5000 workers' Partials (float64 sums) merge to the mean of all their iterations
+    within 1e-12 relative; float32 sums of the same per-worker values would be off by ~1e-4
+    (the reason Partial arrays are float64)."""
+    from pmint.integrators.sppm import Partial, merge_partials
+    rng = np.random.default_rng(3)
+    workers, iters = 5000, 8
+    x = rng.uniform(0.05, 0.3, (workers, 2, 2, 3)) * iters        # Σ of 8 iterations each
+    parts = [Partial(x[w], x[w] ** 2 / iters, iters, [(0, w * iters, iters)], {"k": 1})
+             for w in range(workers)]
+    merged = merge_partials(parts)
+    exact = x.sum(axis=0, dtype=np.float64) / (workers * iters)
+    assert merged.count == workers * iters
+    assert np.abs(merged.mean() / exact - 1).max() < 1e-12
+    acc32 = np.zeros((2, 2, 3), np.float32)
+    for w in range(workers):
+        acc32 += x[w].astype(np.float32)
+    assert np.abs(acc32 / (workers * iters) / exact - 1).max() > 1e-6

@@ -5,7 +5,8 @@
 over the k nearest photons (r = distance to the k-th, capped at r_max) or over
 all photons within a fixed radius. Photons arriving from the other side of the
 surface than the viewer are skipped (the seed tests dot(ω_p, N) > 0; we compare
-against the viewing side so two-sided BSDFs seen from behind work too). An
+against the viewing side so two-sided BSDFs seen from behind work too), except where
+the BSDF has a glossy or diffuse transmission lobe (``photon_term``). An
 optional kernel weights photons by distance to reduce blur at edges:
 
     box           w = 1,             ∫ w dA = π r²
@@ -18,6 +19,9 @@ from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
+
+from .tracing.records import unpack_depth, unpack_normal
+from .tracing.transport import has_smooth_transmission
 
 KERNELS = ("box", "cone", "epanechnikov")
 _KERNEL_AREA = {"box": 1.0, "cone": 1.0 / 3.0, "epanechnikov": 0.5}
@@ -47,7 +51,8 @@ def delta_context(mode=None) -> mi.BSDFContext:
     return ctx
 
 
-def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None):
+def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
+                transmission: bool = False):
     """The per-photon term every density estimate shares: ``term(j, mask) -> (f_r Φ_p, ok)``.
 
     f_r uses the non-delta lobes; photons arriving from the other side of the surface
@@ -55,26 +60,43 @@ def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None):
     viewing side makes two-sided BSDFs seen from behind work too); ``depth_limit``
     (mi.UInt32, one value or one per query, or None) keeps only photons of at most that
     many segments from the light. Call it inside a grid query's callback.
+
+    ``transmission`` (static: the scene has glossy or diffuse transmission lobes,
+    tracing/transport.py): where the BSDF at the query has such a lobe, photons from the
+    other side count too, with f_r evaluated for the pair (ω_p on the far side, ω_o):
+    Mitsuba's eval in Radiance mode, which holds the 1/η² of radiance crossing the
+    interface (the photons, traced in Importance mode, carry flux, which refraction does
+    not scale). Reflection-only BSDFs keep the side test (it stops leaks through thin walls).
     """
     ctx = smooth_context()
     view_side = dr.sign(dr.dot(si.to_world(si.wi), si.n))
     n_view = si.n * view_side
+    if transmission:
+        both_sides = has_smooth_transmission(bsdf.flags())
 
     def term(j, mask):
-        wi = dr.gather(mi.Vector3f, photons.wi, j, mask)
-        flux = dr.gather(mi.Spectrum, photons.flux, j, mask)
-        ok = mask & (dr.dot(wi, si.n) * view_side > 0)
+        # The records are decoded here, in the query kernel (tracing/records.py).
+        wi = photons.gather_wi(j, mask)
+        same = dr.dot(wi, si.n) * view_side > 0
+        ok = mask & same
+        # The normal of the photon's side: n_view, or its opposite for a transmitted photon.
+        n_side = n_view
+        if transmission:
+            ok = mask & (same | both_sides)
+            n_side = dr.select(same, n_view, -n_view)
         # Convex edges: a photon on the inside of an adjacent face (a closed box around a
         # light, seen from outside) arrives from the viewer's side of this face's plane, so
         # the side test keeps it: light leaks round the edge. It lies behind the viewer's
         # tangent plane and its surface faces another way; photons round concave corners
         # (in front of the plane) and on gently curved surfaces (normals nearly parallel)
         # are kept as before (tests/test_stiff.py::test_light_enclosed_in_opaque_box).
-        n_j = dr.gather(mi.Normal3f, photons.normal, j, mask)
+        nd = photons.gather_nd(j, mask)
+        n_j = unpack_normal(nd)
         x_j = dr.gather(mi.Point3f, photons.position, j, mask)
-        ok &= (dr.dot(n_j, n_view) >= 0.5) | (dr.dot(x_j - si.p, n_view) >= 0.0)
+        ok &= (dr.dot(n_j, n_side) >= 0.5) | (dr.dot(x_j - si.p, n_side) >= 0.0)
         if depth_limit is not None:
-            ok &= dr.gather(mi.UInt32, photons.depth, j, mask) <= depth_limit
+            ok &= unpack_depth(nd) <= depth_limit
+        flux = photons.gather_flux(j, ok)
         wo = si.to_local(wi)
         # BSDF.eval returns f·|cos θ_o|; the density estimate needs f alone.
         f = bsdf.eval(ctx, si, wo, ok) / dr.maximum(dr.abs(mi.Frame3f.cos_theta(wo)), 1e-6)
@@ -84,17 +106,19 @@ def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None):
 
 
 def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
-                    kernel: str = "box", active=True, max_depth: int | None = None):
+                    kernel: str = "box", active=True, max_depth: int | None = None,
+                    transmission: bool = False):
     """Σ_p w_p f_r(x, ω_p, ω_o) Φ_p / (∫w dA) at ``si`` over the photons within ``radius``.
 
     ``radius`` is a python float or per-lane mi.Float. ``max_depth``: only photons of at
-    most that many segments from the light (a path-length limit). Returns (L_r, count).
+    most that many segments from the light (a path-length limit). ``transmission``: see
+    :func:`photon_term`. Returns (L_r, count).
     """
     if isinstance(radius, (int, float)):
         radius = dr.opaque(mi.Float, float(radius))  # a literal would recompile per value
     r2 = dr.square(mi.Float(radius))
     depth_limit = None if max_depth is None else dr.opaque(mi.UInt32, max(int(max_depth), 0))
-    term = photon_term(photons, si, bsdf, depth_limit)
+    term = photon_term(photons, si, bsdf, depth_limit, transmission)
 
     def contribution(j, d2, mask):
         value, _ = term(j, mask)
@@ -108,7 +132,7 @@ def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
 
 def knn_radiance(photons, grid, si, bsdf, k: int, r_max: float, min_photons: int,
                  kernel: str = "box", active=True, r_guess: float | None = None,
-                 max_depth: int | None = None):
+                 max_depth: int | None = None, transmission: bool = False):
     """The seed's RadianceEstimate: k nearest photons within r_max, zero below ``min_photons``.
 
     k = 0 means a fixed-radius estimate at r_max. ``r_guess`` (< r_max) is a radius
@@ -121,7 +145,8 @@ def knn_radiance(photons, grid, si, bsdf, k: int, r_max: float, min_photons: int
         r, found = knn_radius(grid, si.p, k, r_max, active, r_guess)
     else:
         r = mi.Float(r_max)
-    L, count = photon_radiance(photons, grid, si, bsdf, r, kernel, active, max_depth)
+    L, count = photon_radiance(photons, grid, si, bsdf, r, kernel, active, max_depth,
+                               transmission)
     if kernel == "box":
         # r_k passes through the k-th photon, so k photons over π r_k² overestimate the
         # density by k/(k-1) (exactly so for a Poisson process); (k-1)/(π r_k²) does not.
@@ -193,12 +218,12 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     # that order favours dense cells, which measured +1.7 % on the sphere furnace).
     idx = dr.compress(_is_cache_point(dr.arange(mi.UInt32, n), stride))
     p = dr.gather(mi.Point3f, photons.position, idx)
-    n_o = dr.gather(mi.Normal3f, photons.normal, idx)
+    n_o = photons.gather_normal(idx)
     r = min(r_max, density_radius(n, area, k, factor=1.0) or r_max)
 
     def irradiance(j, d2, mask):
-        wi = dr.gather(mi.Vector3f, photons.wi, j, mask)
-        nj = dr.gather(mi.Normal3f, photons.normal, j, mask)
+        wi = photons.gather_wi(j, mask)
+        nj = photons.gather_normal(j, mask)
         ok = mask & (dr.dot(wi, n_o) > 0) & (dr.dot(nj, n_o) > 0.5)
         # Only the photons that are not cache points (scaled by stride/(stride-1) below).
         # Counting them biased both ways: a point's own photon added +1/k to every estimate,
@@ -208,7 +233,7 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
         # sphere furnace, tests/test_stiff.py). Cache points and the photons that estimate
         # their irradiance are then disjoint subsets (a thinning), so neither bias remains.
         ok &= ~_is_cache_point(j, stride)
-        return dr.select(ok, dr.gather(mi.Spectrum, photons.flux, j, mask), 0.0)
+        return dr.select(ok, photons.gather_flux(j, ok), 0.0)
 
     acc, _ = grid.range_query(p, r, irradiance, mi.Spectrum(0.0))
     scale = stride / (stride - 1) if stride > 1 else 1.0

@@ -23,7 +23,12 @@ from ..estimators import (KERNELS, cached_radiance, delta_context, density_radiu
 from ..params import Params
 from ..scene_info import check_radius_precision, scene_features
 from ..search.grid import HashGrid
+from ..support import check_scene
 from ..tracing.photons import trace_photons
+from ..tracing.rays import sample_emitter_visible, spawn_ray
+from ..tracing.transport import (has_delta_scatter, has_null, has_smooth_transmission,
+                                 intersect_past_null, sample_lobes, scene_lobes,
+                                 SceneLobes)
 from .common import (RNG, Film, accumulator, add_at, begin_render, compact, mis_power,
                      plain_seed, seed_hash)
 
@@ -158,7 +163,7 @@ class PhotonMapper(mi.SamplingIntegrator):
 
     def __init__(self, props=mi.Properties()):
         super().__init__(props)
-        p = Params(props, "photonmapper")
+        p = Params(props, "photonmapper", legacy=True)   # + Mitsuba 0.6 names
         self.global_photons = p.int("global_photons", 250_000, 0)
         self.caustic_photons = p.int("caustic_photons", 250_000, 0)
         self.global_lookup_radius = p.float("global_lookup_radius", 0.05, 0.0, 1e3, min_open=True)
@@ -179,6 +184,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         p.finish()
         #: What the last render built and left out (for users and tests).
         self.stats: dict = {}
+        self._lobes = SceneLobes(False, False)   # the render's scene's (tracing/transport.py)
 
     # ------------------------------------------------------------------ maps
     def build_maps(self, scene: mi.Scene, seed: int) -> dict:
@@ -187,7 +193,11 @@ class PhotonMapper(mi.SamplingIntegrator):
         R = feat.radius
         left_out = {}
         maps = {"radius_global": self.global_lookup_radius * R,
-                "radius_caustic": self.caustic_lookup_radius * R}
+                "radius_caustic": self.caustic_lookup_radius * R,
+                # Static: estimates count photons from both sides where a BSDF transmits,
+                # walks step over null components (tracing/transport.py).
+                "lobes": scene_lobes(scene)}
+        self._lobes = maps["lobes"]
         want_global = self.global_photons > 0
         want_caustic = self.caustic_photons > 0 and self.final_gather
         if not feat.has_smooth:
@@ -216,7 +226,8 @@ class PhotonMapper(mi.SamplingIntegrator):
             photon_depth = -1 if self.max_depth == -1 else self.max_depth - 1
             pm = trace_photons(scene, n, seed=seed_hash(seed, key), max_depth=photon_depth,
                                rr_depth=self.rr_depth, caustic_only=caustic_only,
-                               name=name.replace("_map", "_photons"))
+                               name=name.replace("_map", "_photons"),
+                               null=maps["lobes"].null)
             capped += pm.n_capped
             dropped += pm.n_dropped
             r = maps["radius_" + name.split("_")[0]]
@@ -228,12 +239,15 @@ class PhotonMapper(mi.SamplingIntegrator):
             # waste less), and the first k-NN search stops at 1.5 r_typ.
             r_typ = density_radius(len(pm), feat.smooth_area, k, factor=1.0) if k else None
             cell = 2.0 * r if r_typ is None else min(2.0 * r, r_typ)
+            grid = None
             if len(pm):
-                # Store the photons in grid order: queries then read neighbouring photons
-                # from neighbouring memory (random gathers made the queries memory-bound).
-                pm = pm.take(HashGrid(pm.position, cell).order)
+                # The photons in grid order (queries read neighbouring photons from
+                # neighbouring memory: random gathers made them memory-bound), the grid an
+                # index of 4-8 bytes per photon that shares the map's positions.
+                grid = HashGrid(pm.position, cell, table_size=len(pm), index=False)
+                pm = pm.in_grid_order(grid)
                 maps[name] = pm
-            maps[name + "_grid"] = HashGrid(pm.position, cell) if len(pm) else None
+            maps[name + "_grid"] = grid
             maps[name + "_guess"] = None if r_typ is None else 1.5 * r_typ
             if len(pm):
                 # k-NN radii are about r_typ where the photon density is average.
@@ -266,9 +280,11 @@ class PhotonMapper(mi.SamplingIntegrator):
     def render(self, scene: mi.Scene, sensor=0, seed=0, spp: int = 0,
                develop: bool = True, evaluate: bool = True):
         sensor = begin_render(scene, sensor)
+        check_scene(scene, sensor, "photonmapper")
         seed = plain_seed(seed)
         if spp == 0:
             spp = sensor.sampler().sample_count()
+        self._lobes = scene_lobes(scene)
         with dr.suspend_grad():
             maps = self.build_maps(scene, seed)
             film = Film(sensor)
@@ -348,16 +364,22 @@ class PhotonMapper(mi.SamplingIntegrator):
         through glass and mirrors cost only themselves. ``si``: the first hit, if known.
         """
         ctx_delta = delta_context()
+        null = self._lobes.null   # static: null components are stepped over, not vertices
         max_depth = self.max_specular_depth if max_depth is None else max_depth
         for depth in range(max_depth + 1):
             if si is None or depth > 0:
-                si = scene.ray_intersect(ray)
+                if null:
+                    si, w_null = intersect_past_null(scene, ray, rng)
+                    beta = beta * w_null
+                else:
+                    si = scene.ray_intersect(ray)
             on_hit(depth, si, beta, lanes)
             valid = si.is_valid()
             bsdf = si.bsdf(ray)
             flags = bsdf.flags()
             smooth = valid & mi.has_flag(flags, mi.BSDFFlags.Smooth)
-            delta = valid & mi.has_flag(flags, mi.BSDFFlags.Delta)
+            delta = valid & (has_delta_scatter(flags) if null else
+                             mi.has_flag(flags, mi.BSDFFlags.Delta))
             dr.eval(si, smooth, delta)
             idx, keep_w = compact(smooth) if on_smooth is not None else (mi.UInt32(), None)
             if dr.width(idx):
@@ -367,10 +389,10 @@ class PhotonMapper(mi.SamplingIntegrator):
                 on_smooth(depth, *batch)
             if depth == max_depth:
                 break
-            bs, w = bsdf.sample(ctx_delta, si, rng.next_1d(), rng.next_2d(), delta)
+            bs, w = sample_lobes(bsdf, ctx_delta, si, rng.next_1d(), rng.next_2d(), delta, null)
             beta = beta * w
             alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
-            ray = si.spawn_ray(si.to_world(bs.wo))
+            ray = spawn_ray(si, si.to_world(bs.wo))
             dr.eval(alive, beta, ray, rng.pcg.state)
             keep, keep_w = compact(alive)
             if dr.width(keep) == 0:
@@ -416,7 +438,8 @@ class PhotonMapper(mi.SamplingIntegrator):
             return mi.Spectrum(0.0)
         L, _ = knn_radiance(pm, maps[which + "_map_grid"], si, si.bsdf(), k,
                             r_max, self.min_photons, self.kernel, active,
-                            r_guess=maps[which + "_map_guess"], max_depth=photon_depth)
+                            r_guess=maps[which + "_map_guess"], max_depth=photon_depth,
+                            transmission=maps["lobes"].smooth_transmission)
         return L
 
     def gather_estimate(self, maps, si, flags, active, photon_depth=None):
@@ -425,9 +448,15 @@ class PhotonMapper(mi.SamplingIntegrator):
         if cache is None:
             return self.estimate(maps, "global", si, active, gather=True, photon_depth=photon_depth)
         glossy = mi.has_flag(flags, mi.BSDFFlags.Glossy)
+        if maps["lobes"].smooth_transmission:
+            # ρ/π · E is diffuse reflection: transmitting BSDFs take the direct estimate.
+            glossy |= has_smooth_transmission(flags)
+        if maps["lobes"].null:
+            # ... and so do BSDFs with a null component (ρ would include the pass-through).
+            glossy |= has_null(flags)
         dr.eval(si, active, glossy)
         L, found = cached_radiance(cache, si, si.bsdf(), active & ~glossy)
-        direct = active & ~found   # glossy lobes, or no cached point near
+        direct = active & ~found   # glossy or transmission lobes, or no cached point near
         dr.eval(L, direct)
         idx = dr.compress(direct)
         if dr.width(idx):
@@ -468,7 +497,8 @@ class PhotonMapper(mi.SamplingIntegrator):
             return dr.zeros(mi.Spectrum, n)
         si, owner, rng = replicate(si, Nd, seed)
         bsdf = si.bsdf()
-        ds, em_w = scene.sample_emitter_direction(si, rng.next_2d(), True)
+        null = self._lobes.null
+        ds, em_w = sample_emitter_visible(scene, si, rng.next_2d(), null=null)
         wo = si.to_local(ds.d)
         f, pdf_b = bsdf.eval_pdf(smooth_context(), si, wo, ds.pdf > 0)
         mis = dr.select(ds.delta, 1.0, mis_power(Nd, ds.pdf, Ng, pdf_b))
@@ -481,10 +511,16 @@ class PhotonMapper(mi.SamplingIntegrator):
         if Ng == 0:
             return dr.zeros(mi.Spectrum, n)
         si, owner, rng = replicate(si, Ng, seed)
-        bs, w = si.bsdf().sample(smooth_context(), si, rng.next_1d(), rng.next_2d())
+        null = self._lobes.null
+        bs, w = sample_lobes(si.bsdf(), smooth_context(), si, rng.next_1d(), rng.next_2d(), True,
+                             null)
         ok = (bs.pdf > 0) & (dr.max(w, axis=0) > 0)
-        ray = si.spawn_ray(si.to_world(bs.wo))
-        si_y = scene.ray_intersect(ray, ok)
+        ray = spawn_ray(si, si.to_world(bs.wo))
+        if null:
+            si_y, w_null = intersect_past_null(scene, ray, rng, ok)
+            w = w * w_null
+        else:
+            si_y = scene.ray_intersect(ray, ok)
         ds = mi.DirectionSample3f(scene, si_y, si)
         pdf_e = scene.pdf_emitter_direction(si, ds, ok)
         mis = mis_power(Ng, bs.pdf, Nd, pdf_e)
@@ -507,15 +543,17 @@ class PhotonMapper(mi.SamplingIntegrator):
         dr.eval(si, flags)
         out = self.gather_estimate(maps, si, flags, active & mi.has_flag(flags, mi.BSDFFlags.Smooth),
                                    photon_depth=left)
-        delta = active & mi.has_flag(flags, mi.BSDFFlags.Delta)
+        null = maps["lobes"].null
+        delta = active & (has_delta_scatter(flags) if null else
+                          mi.has_flag(flags, mi.BSDFFlags.Delta))
         chain = self.max_specular_depth - 1 if left is None else \
             min(self.max_specular_depth - 1, left - 1)
         if chain < 0 or not dr.any(delta):
             return out
         # Delta lobes at the first hit: follow the chain (compacted) and add what it finds.
-        bs, w = bsdf.sample(delta_context(), si, rng.next_1d(), rng.next_2d(), delta)
+        bs, w = sample_lobes(bsdf, delta_context(), si, rng.next_1d(), rng.next_2d(), delta, null)
         alive = delta & (bs.pdf > 0) & (dr.max(w, axis=0) > 0)
-        next_ray = si.spawn_ray(si.to_world(bs.wo))
+        next_ray = spawn_ray(si, si.to_world(bs.wo))
         dr.eval(out, alive, w, next_ray, rng.pcg.state)
         idx = dr.compress(alive)
         if dr.width(idx) == 0:

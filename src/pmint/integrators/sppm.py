@@ -23,7 +23,8 @@ Each iteration (the stage names of the papers):
    ``direct=photons`` the photons carry direct light too.
 3. Trace photons and accumulate, per visible point x with throughput β:
        Φ = β Σ_p f_r(x, ω_p, ω_o) Φ_p,  M = number of photons p within R of x
-   (photons from the other side of the surface are skipped, as in the estimators).
+   (photons from the other side of the surface are skipped, as in the estimators, except
+   where the BSDF has a glossy or diffuse transmission lobe).
 4. Update pixel values from this pass's photons (per-pixel mode: the radius reduction and
    flux correction of Hachisuka et al. 2008, kept by H&J 2009; pbrt-v4's "update pixel
    values"):
@@ -53,9 +54,13 @@ from ..estimators import delta_context, photon_term, smooth_context
 from ..params import Params
 from ..scene_info import check_radius_precision, scene_features
 from ..search.grid import HashGrid
+from ..support import check_scene
 from ..tracing import photons as _photons
 from ..tracing.emission import emitter_powers
 from ..tracing.photons import PhotonMap, trace_photons
+from ..tracing.rays import sample_emitter_visible, spawn_ray
+from ..tracing.transport import (has_delta_scatter, intersect_past_null, sample_lobes,
+                                 scene_lobes)
 from .common import RNG, Film, begin_render, iteration_count, mis_power, plain_seed, seed_hash
 
 log = logging.getLogger("pmint")
@@ -100,10 +105,10 @@ def global_radius(r1: float, alpha: float, iteration: int) -> float:
 # ---------------------------------------------------------------------- photon pass
 
 def trace_photon_pass(scene, n_paths: int, seed: int, max_depth: int, rr_depth: int,
-                      powers) -> PhotonMap:
+                      powers, null: bool | None = None) -> PhotonMap:
     """One iteration's photons (:func:`pmint.tracing.photons.trace_photons`)."""
     return trace_photons(scene, n_paths, seed=seed, max_depth=max_depth, rr_depth=rr_depth,
-                         powers=powers, name="photon_count")
+                         powers=powers, name="photon_count", null=null)
 
 
 # ---------------------------------------------------------------------- visible points
@@ -125,7 +130,7 @@ class VisiblePoints:
 
 def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_depth: int,
                          max_specular_depth: int, hide_emitters: bool,
-                         spp: int = 1) -> VisiblePoints:
+                         spp: int = 1, null: bool | None = None) -> VisiblePoints:
     """``spp`` camera rays per pixel (pixel-major lanes), followed through delta lobes to a
     non-delta vertex.
 
@@ -143,13 +148,19 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
     vp_beta = dr.zeros(mi.Spectrum, n)
     vp_depth = dr.zeros(mi.UInt32, n)
     found = dr.zeros(mi.Bool, n)
+    if null is None:   # static: null components are stepped over, not vertices
+        null = scene_lobes(scene).null
     for bounce in range(max_specular_depth + 1):
         segments = bounce + 1
         if max_depth != -1 and segments > max_depth:
             break
         # Opaque: every bounce after the first runs the same kernel, however deep a pass goes.
         seg = dr.opaque(mi.UInt32, segments)
-        si = scene.ray_intersect(ray, active)
+        if null:
+            si, w_null = intersect_past_null(scene, ray, rng, active)
+            beta = beta * w_null
+        else:
+            si = scene.ray_intersect(ray, active)
         # ---------------------- Emission seen through the delta chain ----------------------
         if bounce > 0 or not hide_emitters:
             emitted += dr.select(active, beta * si.emitter(scene).eval(si, active), 0.0)
@@ -157,7 +168,8 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
         bsdf = si.bsdf(ray)
         flags = bsdf.flags()
         smooth = active & mi.has_flag(flags, mi.BSDFFlags.Smooth)
-        delta = active & mi.has_flag(flags, mi.BSDFFlags.Delta)
+        delta = active & (has_delta_scatter(flags) if null else
+                          mi.has_flag(flags, mi.BSDFFlags.Delta))
         both = smooth & delta
         stop = smooth & (~delta | (rng.next_1d() < 0.5))
         w_both = dr.select(both, 2.0, 1.0)
@@ -168,17 +180,18 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
         found |= stop
         # ---------------------- Continue through the delta lobe ----------------------
         go = delta & ~stop
-        bs, w = bsdf.sample(ctx, si, rng.next_1d(), rng.next_2d(), go)
+        bs, w = sample_lobes(bsdf, ctx, si, rng.next_1d(), rng.next_2d(), go, null)
         beta = beta * w * w_both
         active = go & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
-        ray = si.spawn_ray(si.to_world(bs.wo))
+        ray = spawn_ray(si, si.to_world(bs.wo))
         dr.eval(emitted, beta, active, ray, vp_si, vp_beta, vp_depth, found, rng.pcg)
         if bounce == max_specular_depth or not dr.any(active):
             break
     return VisiblePoints(vp_si, vp_beta, found, vp_depth, emitted)
 
 
-def direct_at(scene, vp: VisiblePoints, seed: int, max_depth: int) -> mi.Spectrum:
+def direct_at(scene, vp: VisiblePoints, seed: int, max_depth: int,
+              null: bool | None = None) -> mi.Spectrum:
     """β · (direct light at the visible points): one emitter and one BSDF sample, power
     heuristic (as the photonmapper's direct term with one sample each)."""
     n = dr.width(vp.found)
@@ -189,16 +202,23 @@ def direct_at(scene, vp: VisiblePoints, seed: int, max_depth: int) -> mi.Spectru
     bsdf = si.bsdf()
     ctx = smooth_context()
     rng = RNG(n, seed)
+    if null is None:   # static: shadow and BSDF rays see through null components
+        null = scene_lobes(scene).null
     # ---------------------- Emitter sampling ----------------------
-    ds, em_w = scene.sample_emitter_direction(si, rng.next_2d(), True, active)
+    ds, em_w = sample_emitter_visible(scene, si, rng.next_2d(), active, null)
     ok = active & (ds.pdf > 0)
     f, pdf_b = bsdf.eval_pdf(ctx, si, si.to_local(ds.d), ok)
     mis = dr.select(ds.delta, 1.0, mis_power(1, ds.pdf, 1, pdf_b))
     L = dr.select(ok, f * em_w * mis, 0.0)
     # ---------------------- BSDF sampling ----------------------
-    bs, w = bsdf.sample(ctx, si, rng.next_1d(), rng.next_2d(), active)
+    bs, w = sample_lobes(bsdf, ctx, si, rng.next_1d(), rng.next_2d(), active, null)
     ok = active & (bs.pdf > 0) & (dr.max(w, axis=0) > 0)
-    si_y = scene.ray_intersect(si.spawn_ray(si.to_world(bs.wo)), ok)
+    ray_y = spawn_ray(si, si.to_world(bs.wo))
+    if null:
+        si_y, w_null = intersect_past_null(scene, ray_y, rng, ok)
+        w = w * w_null
+    else:
+        si_y = scene.ray_intersect(ray_y, ok)
     ds_y = mi.DirectionSample3f(scene, si_y, si)
     pdf_e = scene.pdf_emitter_direction(si, ds_y, ok)
     L += dr.select(ok, w * si_y.emitter(scene).eval(si_y, ok) * mis_power(1, bs.pdf, 1, pdf_e), 0.0)
@@ -209,21 +229,22 @@ def direct_at(scene, vp: VisiblePoints, seed: int, max_depth: int) -> mi.Spectru
 
 
 def gather_photons(photons, grid: HashGrid | None, vp: VisiblePoints, radius,
-                   max_depth: int):
+                   max_depth: int, transmission: bool = False):
     """(Φ, M) at the visible points: Φ = β Σ f_r Φ_p over the photons within ``radius``
     (per-pixel mi.Float or one opaque value), M their number.
 
     Like :func:`pmint.estimators.photon_radiance` (non-delta lobes, photons from the other
     side skipped) but unnormalised, counting only the photons used, and keeping paths
     within ``max_depth`` segments: a photon of depth d at a visible point d_c segments from
-    the camera makes a path of d_c + d segments (Mitsuba's max_depth).
+    the camera makes a path of d_c + d segments (Mitsuba's max_depth). ``transmission``:
+    the scene has glossy or diffuse transmission lobes (estimators.photon_term).
     """
     n = dr.width(vp.found)
     if grid is None or grid.n_points == 0:
         return dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
     si = vp.si
     limit = None if max_depth == -1 else dr.opaque(mi.UInt32, max_depth) - vp.depth
-    term = photon_term(photons, si, si.bsdf(), limit)
+    term = photon_term(photons, si, si.bsdf(), limit, transmission)
 
     def contribution(j, d2, mask):
         value, ok = term(j, mask)
@@ -236,20 +257,33 @@ def gather_photons(photons, grid: HashGrid | None, vp: VisiblePoints, radius,
 
 # ---------------------------------------------------------------------- per-pixel statistics
 
+#: Per-pixel accumulators are float64: over 10^5 iterations float32 sums drift (a sum of
+#: 2·10^4 equal addends ends 3e-5 off; τ's rescaling and R's shrinking, one rounding each per
+#: iteration, drift alike), tests/test_sppm.py::test_accumulators_keep_precision.
+Float64 = dr.float64_array_t(mi.Float)
+Spectrum64 = dr.float64_array_t(mi.Spectrum)
+
+
 @dataclass
 class PixelState:
-    """SPPM's per-pixel statistics (Hachisuka & Jensen 2009), carried across iterations."""
-    N: mi.Float          # accumulated photon count (after the α reduction)
-    R: mi.Float          # search radius
-    tau: mi.Spectrum     # accumulated flux Σ β f_r Φ_p, rescaled with the radius
-    direct: mi.Spectrum  # Σ over iterations of the direct light and the chain's emission
+    """SPPM's per-pixel statistics (Hachisuka & Jensen 2009), carried across iterations
+    (float64: see Float64 above)."""
+    N: object            # Float64, accumulated photon count (after the α reduction)
+    R: object            # Float64, search radius (queries take it as float32: :attr:`radius`)
+    tau: object          # Spectrum64, accumulated flux Σ β f_r Φ_p, rescaled with the radius
+    direct: object       # Spectrum64, Σ over iterations of the direct light and chain emission
 
     @staticmethod
     def new(n: int, radius: float) -> PixelState:
-        s = PixelState(dr.zeros(mi.Float, n), dr.full(mi.Float, radius, n),
-                       dr.zeros(mi.Spectrum, n), dr.zeros(mi.Spectrum, n))
+        s = PixelState(dr.zeros(Float64, n), dr.full(Float64, radius, n),
+                       dr.zeros(Spectrum64, n), dr.zeros(Spectrum64, n))
         s._opaque()
         return s
+
+    @property
+    def radius(self) -> mi.Float:
+        """The search radius of the next photon pass (float32, as positions are)."""
+        return mi.Float(self.R)
 
     def update(self, direct, phi, M, alpha: float) -> None:
         """The papers' rule, in this one place (pbrt-v4 updates the same way):
@@ -258,20 +292,21 @@ class PixelState:
 
         ``ratio`` = R_new²/R_old² ≤ 1 (1 where M = 0, then Φ = 0 too): R never grows.
         """
+        M = Float64(M)
         has = M > 0
         N_new = self.N + alpha * M
-        ratio = dr.select(has, N_new / dr.maximum(self.N + M, 1e-30), 1.0)
+        ratio = dr.select(has, N_new / dr.maximum(self.N + M, 1e-300), 1.0)
         self.R = self.R * dr.minimum(dr.sqrt(ratio), 1.0)
-        self.tau = (self.tau + phi) * ratio
+        self.tau = (self.tau + Spectrum64(phi)) * ratio
         self.N = N_new
-        self.direct = self.direct + direct
+        self.direct = self.direct + Spectrum64(direct)
         self._opaque()
 
     def radiance(self, iterations: int) -> mi.Spectrum:
         """L = direct / n + τ / (n π R²) after n iterations."""
-        n = dr.opaque(mi.Float, float(iterations))
-        photon = self.tau / dr.maximum(n * dr.pi * dr.square(self.R), 1e-30)
-        return self.direct / n + dr.select(self.R > 0, photon, 0.0)
+        n = dr.opaque(Float64, float(iterations))
+        photon = self.tau / dr.maximum(n * dr.pi * dr.square(self.R), 1e-300)
+        return mi.Spectrum(self.direct / n + dr.select(self.R > 0, photon, 0.0))
 
     def _opaque(self):
         # Evaluated, non-literal state: the next iteration's kernels are the same.
@@ -359,7 +394,7 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
     def __init__(self, props=None):
         props = mi.Properties() if props is None else props
         super().__init__(props)
-        p = Params(props, self.NAME)
+        p = Params(props, self.NAME, legacy=True)   # + Mitsuba 0.6 names
         self.photon_count = p.int("photon_count", 250_000, 1)
         self.initial_radius = p.float("initial_radius", 0.0, 0.0)
         self.radius_mode = p.choice("radius_mode", "per_pixel", RADIUS_MODES)
@@ -422,12 +457,14 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
 
     # ------------------------------------------------------------------ the loop
     def _run(self, scene, film: Film, seed: int, first: int, n_max: int | None):
+        check_scene(scene, film.sensor, self.NAME)
         t0 = time.perf_counter()
         deadline = t0 + self.timeout if self.timeout > 0 else None
         per_pixel = self.radius_mode == "per_pixel"
         r0 = self.initial_radius or auto_radius(scene, self.photon_count)
         n_px = film.n_pixels
         feat = scene_features(scene)
+        self._lobes = scene_lobes(scene)
         # A photon needs at least one segment from its visible point to the camera.
         photon_depth = -1 if self.max_depth == -1 else self.max_depth - 1
         trace = photon_depth != 0 and feat.n_emitters > 0 and feat.has_smooth
@@ -441,11 +478,12 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
                         self.NAME)
             trace = False
         self.state = state = PixelState.new(n_px, r0) if per_pixel else None
-        acc_sum, acc_sq = dr.zeros(mi.Spectrum, n_px), dr.zeros(mi.Spectrum, n_px)
+        acc_sum, acc_sq = dr.zeros(Spectrum64, n_px), dr.zeros(Spectrum64, n_px)   # float64
         dr.make_opaque(acc_sum, acc_sq)   # not literals, or iteration 2 compiles anew
         self.partial = None
         fixed = (trace_visible_points(scene, film, seed, 0, self.max_depth,
-                                      self.max_specular_depth, self.hide_emitters)
+                                      self.max_specular_depth, self.hide_emitters,
+                                      null=self._lobes.null)
                  if self.FIXED_EYE_PASS else None)
         times, done, stopped_by, mean_r = [], 0, "iterations", r0
         # Radii below the float32 position precision: warned once, at the start or when the
@@ -457,7 +495,7 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
         def current():
             if per_pixel:
                 return state.radiance(done)
-            return acc_sum / dr.opaque(mi.Float, float(max(done, 1)))
+            return mi.Spectrum(acc_sum / dr.opaque(Float64, float(max(done, 1))))
 
         while n_max is None or done < n_max:
             t_it = time.perf_counter()
@@ -466,11 +504,12 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
             K = self.camera_samples
             vp = fixed if fixed is not None else trace_visible_points(
                 scene, film, seed, it, self.max_depth, self.max_specular_depth,
-                self.hide_emitters, K)
+                self.hide_emitters, K, self._lobes.null)
             # ---------------------- Direct illumination ----------------------
             direct = mi.Spectrum(vp.emitted)
             if self.direct == "emitter":
-                direct += direct_at(scene, vp, seed_hash(seed, it, _KEY_DIRECT), self.max_depth)
+                direct += direct_at(scene, vp, seed_hash(seed, it, _KEY_DIRECT), self.max_depth,
+                                    self._lobes.null)
             if K > 1:
                 # The K samples' average for emission and direct light; the first sample's
                 # visible point for the photons (one per pixel and iteration, as in SPPM).
@@ -478,7 +517,7 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
                 vp = vp.take(dr.arange(mi.UInt32, n_px) * K)
             # ---------------------- Trace photons and accumulate contributions ----------------------
             if per_pixel:
-                radius = state.R
+                radius = state.radius
                 r_sum, k = dr.sum(dr.select(vp.found, radius, 0.0)), dr.count(vp.found)
                 dr.eval(r_sum, k)
                 mean_r = float(r_sum[0]) / int(k[0]) if int(k[0]) else mean_r
@@ -497,7 +536,7 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
             if per_pixel:
                 state.update(direct, phi, M, self.alpha)
             else:
-                x = direct + phi / (dr.pi * dr.square(radius))
+                x = Spectrum64(direct + phi / (dr.pi * dr.square(radius)))
                 acc_sum, acc_sq = acc_sum + x, acc_sq + dr.square(x)
                 dr.make_opaque(acc_sum, acc_sq)
             done += 1
@@ -544,7 +583,8 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
 
     def _photon_pass(self, scene, powers, vp, radius, mean_r, seed, photon_depth, counts):
         """Trace one photon pass and gather it at the visible points: (Φ, M)."""
-        pm = trace_photon_pass(scene, self.photon_count, seed, photon_depth, self.rr_depth, powers)
+        pm = trace_photon_pass(scene, self.photon_count, seed, photon_depth, self.rr_depth, powers,
+                               self._lobes.null)
         counts["photons_dropped"] += pm.n_dropped
         counts["paths_capped"] += pm.n_capped
         if len(pm) == 0:
@@ -556,11 +596,16 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
         # kernel (a scatter-add), so a size that follows each pass's photon count would
         # compile a new kernel whenever it crosses a power of two.
         if self._table_size is None:
-            self._table_size = max(2 * len(pm), 1024)
-        # Cells of twice the mean radius: a query of a typical radius visits ~2x2x2 cells.
-        grid = HashGrid(pm.position, 2.0 * mean_r, table_size=self._table_size, active=keep)
+            self._table_size = max(len(pm), 1024)
+        # Cells of twice the mean radius: a query of a typical radius visits ~2x2x2 cells. The
+        # pass's photons in grid order, the grid an index of 4-8 bytes per photon sharing
+        # their positions (HashGrid index=False).
+        grid = HashGrid(pm.position, 2.0 * mean_r, table_size=self._table_size, active=keep,
+                        index=False)
+        pm = pm.in_grid_order(grid)
         counts["photons_stored"] += grid.n_points
-        phi, M = gather_photons(pm, grid, vp, radius, self.max_depth)
+        phi, M = gather_photons(pm, grid, vp, radius, self.max_depth,
+                                self._lobes.smooth_transmission)
         dr.eval(phi, M)
         return phi, M
 

@@ -7,9 +7,12 @@ each interaction:
 
 1. stored at every non-delta surface (also where the photon is then absorbed):
    position, incident direction, flux, depth, and whether the path so far is
-   L S+ (a caustic photon). Delta BSDFs store nothing;
+   L S+ (a caustic photon), encoded in 24 bytes (:mod:`pmint.tracing.records`). Delta
+   BSDFs store nothing;
 2. scattered by sampling the BSDF in ``TransportMode.Importance``, so refraction
-   changes no flux (seed, "Attention to light refraction");
+   changes no flux (seed, "Attention to light refraction"); a sampled null component
+   (``mask`` cut-outs, ``thindielectric`` transmission) is a pass, no bounce: it changes
+   neither the depth nor the caustic flag (:mod:`pmint.tracing.transport`);
 3. Φ_tentative = Φ · f·|cos θ| / p, then Russian roulette with survival
    q = min(1, max_c Φ_tentative / max_c Φ) and Φ = Φ_tentative / q on survival,
    which keeps the photon flux roughly constant.
@@ -29,6 +32,11 @@ import mitsuba as mi
 
 from ..util import concat
 from .emission import EmitterPowers, emitter_powers, sample_emission
+from .rays import spawn_ray
+from .transport import has_null, is_null_pass, scene_lobes
+from .records import (SCALE_HEADROOM_BITS, WI_BITS, decode_flux, encode_flux, flux_clamped,
+                      flux_scale_for, oct_decode, oct_encode, pack_normal_depth, position_key,
+                      record_bytes, unpack_caustic, unpack_depth, unpack_normal)
 
 log = logging.getLogger("pmint")
 
@@ -41,35 +49,91 @@ PILOT_PATHS = 1 << 14
 #: Bytes of in-flight state per path of a chunk (ray, flux, depth, flags, PCG32 state,
 #: compaction indices and their gathered copies; an upper estimate).
 PATH_STATE_BYTES = 256
-#: Peak bytes per record while a pass is assembled, in units of record_bytes: each bounce's
-#: records of the whole wavefront before compaction, the chunks' records and their
-#: concatenation (bench/bench_memory.py measured ~160 B per record more peak RSS for every
-#: extra record, 3 x 53 B in RGB, plus ~55 B per in-flight path of a chunk).
-RECORD_PEAK_FACTOR = 3
-
-
-def record_bytes(channels: int) -> int:
-    """Bytes of one stored record (position, wi, flux, depth, caustic flag, normal)."""
-    return 12 + 12 + 4 * channels + 4 + 1 + 12
+#: Peak bytes per record while a pass is assembled, in units of record_bytes: each bounce
+#: encodes its records in its own kernel and compacts them (per-bounce arrays are bounded by
+#: the chunk, not by the pass), and past the pilot they are written into reserved arrays
+#: (_RecordStore); bench/bench_memory.py measured 32 B of peak per extra record (1.33 x 24).
+RECORD_PEAK_FACTOR = 2
+#: Records reserved after the pilot: the predicted count times 1 + RESERVE_MARGIN (the
+#: pilot's 16 K paths predict a pass to ~1 %); arrays that fill up grow by RESERVE_GROWTH.
+RESERVE_MARGIN = 0.05
+RESERVE_GROWTH = 1.25
+#: After this many delta scatterings in a row, Russian roulette survives with at most
+#: DELTA_RUN_Q (flux / q: unbiased). Far from the origin a ray offset can start a photon
+#: inside a glass sphere that rests on the floor, at an angle of total internal reflection:
+#: q = min(1, Φ_new/Φ) is then 1 forever, and ~20 such photons per 50 000 paths ran to the
+#: safety cap of 1024 bounces, 20x the time of the pass (issue 16). Paths of diffuse
+#: scattering (the albedo-1 furnace) are unaffected.
+DELTA_RUN = 16
+DELTA_RUN_Q = 0.8
 
 
 @dataclass
 class PhotonMap:
-    """Stored photon records (structure of arrays) and the bookkeeping of the pass."""
-    position: object        # mi.Point3f
-    wi: object              # mi.Vector3f, unit, pointing back along the incoming photon
-    flux: object            # mi.Spectrum; already divided by n_paths
-    depth: object           # mi.UInt32, segments from the light (1 = direct illumination)
-    caustic: object         # mi.Bool, path so far is L S+ (only delta scattering before)
-    normal: object          # mi.Normal3f, geometric normal turned to the side the photon came from
+    """Stored photon records (structure of arrays, 24 bytes each in RGB: tracing/records.py)
+    and the bookkeeping of the pass.
+
+    Kernels read the records with the ``gather_*`` methods, which decode in the kernel that
+    gathers them; the decoded whole-map arrays (``flux``, ``wi``, ``normal``, ``depth``,
+    ``caustic``) are for tests and tools.
+    """
+    position: object        # mi.Point3f, float32
+    flux_code: object       # flux (already divided by n_paths): records.encode_flux
+    wi_code: object         # mi.UInt32, octahedral unit vector pointing back along the photon
+    nd_code: object         # mi.UInt32: normal (turned to the side the photon came from),
+                            # depth (segments from the light, 1 = direct) and the caustic flag
     n_paths: int            # N in Φ_total / N: photon paths emitted for this map
+    flux_scale: float = 1.0  # S of the shared-exponent flux (records.flux_scale_for)
     n_dropped: int = 0      # records dropped because their flux was not finite
     n_capped: int = 0       # paths cut by SAFETY_MAX_DEPTH
     n_rays: int = 0         # rays traced (one per path segment, for speed reports)
+    n_clamped: int = 0      # records whose flux exceeded the scale (clamped)
     emitted_flux: list = field(default_factory=list)  # Φ_total per channel
 
     def __len__(self) -> int:
-        return dr.width(self.depth) if self.depth is not None else 0
+        return dr.width(self.nd_code) if self.nd_code is not None else 0
+
+    # ------------------------------------------------------------------ in kernels
+    @property
+    def _scale(self):
+        return dr.opaque(mi.Float, self.flux_scale)   # a literal would recompile per map
+
+    def gather_flux(self, j, mask=True) -> mi.Spectrum:
+        return decode_flux(dr.gather(type(self.flux_code), self.flux_code, j, mask), self._scale)
+
+    def gather_wi(self, j, mask=True) -> mi.Vector3f:
+        return oct_decode(dr.gather(mi.UInt32, self.wi_code, j, mask), WI_BITS)
+
+    def gather_nd(self, j, mask=True) -> mi.UInt32:
+        """The packed normal | depth | caustic word (unpack_normal / unpack_depth)."""
+        return dr.gather(mi.UInt32, self.nd_code, j, mask)
+
+    def gather_normal(self, j, mask=True) -> mi.Normal3f:
+        return unpack_normal(self.gather_nd(j, mask))
+
+    def gather_depth(self, j, mask=True) -> mi.UInt32:
+        return unpack_depth(self.gather_nd(j, mask))
+
+    # ------------------------------------------------------------------ whole-map views
+    @property
+    def flux(self) -> mi.Spectrum:
+        return decode_flux(self.flux_code, self._scale)
+
+    @property
+    def wi(self) -> mi.Vector3f:
+        return oct_decode(self.wi_code, WI_BITS)
+
+    @property
+    def normal(self) -> mi.Normal3f:
+        return unpack_normal(self.nd_code)
+
+    @property
+    def depth(self) -> mi.UInt32:
+        return unpack_depth(self.nd_code)
+
+    @property
+    def caustic(self) -> mi.Bool:
+        return unpack_caustic(self.nd_code)
 
     def select(self, mask) -> "PhotonMap":
         """The records where ``mask`` holds (same bookkeeping)."""
@@ -78,20 +142,42 @@ class PhotonMap:
     def take(self, idx) -> "PhotonMap":
         """The records at indices ``idx``, in that order (same bookkeeping)."""
         g = lambda x: dr.gather(type(x), x, idx)
-        return PhotonMap(g(self.position), g(self.wi), g(self.flux), g(self.depth),
-                         g(self.caustic), g(self.normal), self.n_paths, self.n_dropped,
-                         self.n_capped, self.n_rays, list(self.emitted_flux))
+        return PhotonMap(g(self.position), g(self.flux_code), g(self.wi_code), g(self.nd_code),
+                         self.n_paths, self.flux_scale, self.n_dropped, self.n_capped,
+                         self.n_rays, self.n_clamped, list(self.emitted_flux))
+
+    def in_grid_order(self, grid) -> "PhotonMap":
+        """The records of an index-free grid (``HashGrid(..., index=False)`` over this map's
+        positions) in its order, sharing its sorted positions; releases the grid's order.
+        The grid then passes queries' callbacks indices into the returned map.
+
+        Consumes this map: each of its arrays is released once its reordered copy exists, so
+        the peak is the map plus one array, not two maps."""
+        self.position = None          # the grid holds the sorted positions
+        cols = []
+        for name in ("flux_code", "wi_code", "nd_code"):
+            x = getattr(self, name)
+            y = dr.gather(type(x), x, grid.order)
+            dr.eval(y)
+            setattr(self, name, None)
+            del x
+            cols.append(y)
+        grid.release_order()
+        return PhotonMap(grid.points, *cols, self.n_paths, self.flux_scale, self.n_dropped,
+                         self.n_capped, self.n_rays, self.n_clamped, list(self.emitted_flux))
 
     def total_flux(self) -> list:
         """Σ Φ_p per channel over all records (python floats)."""
         if len(self) == 0:
             return [0.0] * dr.size_v(mi.Spectrum)
-        return [float(dr.sum(self.flux[c])[0]) for c in range(dr.size_v(mi.Spectrum))]
+        f = self.flux
+        return [float(dr.sum(f[c])[0]) for c in range(dr.size_v(mi.Spectrum))]
 
 
 def empty_map(n_paths: int, emitted=None) -> PhotonMap:
-    return PhotonMap(mi.Point3f(), mi.Vector3f(), mi.Spectrum(), mi.UInt32(), mi.Bool(),
-                     mi.Normal3f(), n_paths, emitted_flux=list(emitted or []))
+    flux_t = mi.Float if dr.size_v(mi.Spectrum) == 1 else mi.UInt32
+    return PhotonMap(mi.Point3f(), flux_t(), mi.UInt32(), mi.UInt32(), n_paths,
+                     emitted_flux=list(emitted or []))
 
 
 def check_count(name: str, value, minimum: int = 1) -> int:
@@ -105,7 +191,8 @@ def check_count(name: str, value, minimum: int = 1) -> int:
 def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int = -1,
                   rr_depth: int = 1, caustic_only: bool = False,
                   powers: EmitterPowers | None = None, chunk_size: int = DEFAULT_CHUNK,
-                  memory_budget: int | None = None, name: str = "n_paths") -> PhotonMap:
+                  memory_budget: int | None = None, name: str = "n_paths",
+                  null: bool | None = None) -> PhotonMap:
     """Trace ``n_paths`` photon paths through ``scene`` and return the stored records.
 
     max_depth:    longest path in segments (-1: unbounded, cut at SAFETY_MAX_DEPTH and counted);
@@ -118,6 +205,8 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
                   e.g. ``photon_count``). A pilot of the first PILOT_PATHS paths predicts the
                   records of the whole pass, so a pass that cannot fit is refused before the
                   rest is traced (the running total is checked after every chunk too).
+    null:         the scene has null BSDF components (None: from its BSDFs' flags); a pass
+                  through one counts no segment (tracing/transport.py).
     """
     n_paths = check_count(name, n_paths)
     if max_depth != -1:
@@ -134,6 +223,10 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
     budget = memory_budget if memory_budget is not None else _default_budget()
 
     rec_b = record_bytes(channels)
+    if null is None:   # static: null passes are no bounce (tracing/transport.py)
+        null = scene_lobes(scene).null
+    # The shared exponent's scale: from the emitted flux per path (known before tracing).
+    scale = flux_scale_for(max(emitted) / n_paths if emitted else 0.0)
 
     def refuse(records, paths, what):
         return MemoryError(
@@ -149,16 +242,18 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
     offsets = list(range(0, n_paths, chunk_size))
     if n_paths > PILOT_PATHS and chunk_size > PILOT_PATHS:
         offsets = [0] + list(range(PILOT_PATHS, n_paths, chunk_size))
-    parts, n_dropped, n_capped, stored, n_rays = [], 0, 0, 0, 0
+    store = _RecordStore()
+    n_dropped, n_capped, n_clamped, n_rays = 0, 0, 0, 0
     for i, offset in enumerate(offsets):
         n = (offsets[i + 1] if i + 1 < len(offsets) else n_paths) - offset
-        out, dropped, capped, rays = _trace_chunk(scene, powers, n_paths, offset, n, seed, cap,
-                                                  rr_depth, caustic_only)
+        dropped, capped, clamped, rays = _trace_chunk(
+            scene, powers, n_paths, offset, n, seed, cap, rr_depth, caustic_only, scale,
+            store.append, null)
         n_rays += rays
-        parts += out
         n_dropped += dropped
         n_capped += capped
-        stored += sum(dr.width(p[3]) for p in out)
+        n_clamped += clamped
+        stored = store.size
         done = offset + n
         if stored * rec_b * RECORD_PEAK_FACTOR > budget:
             raise refuse(stored, done, "stored")
@@ -167,22 +262,100 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
             if predicted * rec_b * RECORD_PEAK_FACTOR > budget:
                 raise refuse(predicted, n_paths, f"predicted from {stored} records of the first "
                              f"{done} paths:")
+            # The rest of the pass writes into arrays of the predicted size (+ the pilot's
+            # noise): no list of parts and no concatenation, whose copy doubled the peak.
+            store.reserve(int(predicted * (1.0 + RESERVE_MARGIN)) + 1024)
     if n_dropped:
         log.warning("pmint: dropped %d photon records with non-finite flux", n_dropped)
     if n_capped:
         log.warning("pmint: %d photon paths reached the safety cap of %d bounces",
                     n_capped, SAFETY_MAX_DEPTH)
-    if not parts:
+    if n_clamped:
+        log.warning("pmint: %d photon records had a flux over %g times the emitted flux per "
+                    "path and were clamped to it (the records' shared-exponent range)",
+                    n_clamped, 2.0 ** SCALE_HEADROOM_BITS)
+    if store.size == 0:
         log.warning("pmint: %d photon paths stored no photon: no path reached a non-delta "
                     "surface (a scene of only mirrors and glass, or lights facing nothing)",
                     n_paths)
         pm = empty_map(n_paths, emitted)
     else:
-        cols = list(zip(*parts))
-        pm = PhotonMap(*(concat(list(c)) for c in cols), n_paths=n_paths,
-                       emitted_flux=emitted)
-    pm.n_dropped, pm.n_capped, pm.n_rays = n_dropped, n_capped, n_rays
+        pm = PhotonMap(*store.finish(), n_paths=n_paths, flux_scale=scale, emitted_flux=emitted)
+    pm.n_dropped, pm.n_capped, pm.n_rays, pm.n_clamped = n_dropped, n_capped, n_rays, n_clamped
     return pm
+
+
+class _RecordStore:
+    """The records of a pass, appended bounce by bounce.
+
+    Until :meth:`reserve` (the pilot chunk) the parts are kept in a list; afterwards they
+    are written at opaque offsets (one kernel for every part) into preallocated arrays,
+    which grow by RESERVE_GROWTH when the prediction was short, and :meth:`finish` returns
+    views of the written prefix (``dr.reshape(..., shrink=True)``: no copy). The peak is the
+    reserved records plus one bounce's part, instead of the parts and their concatenation.
+    """
+
+    def __init__(self):
+        self.parts, self.buf, self.cap, self.size = [], None, 0, 0
+
+    @staticmethod
+    def types():
+        return (mi.Point3f, mi.Float if dr.size_v(mi.Spectrum) == 1 else mi.UInt32,
+                mi.UInt32, mi.UInt32)
+
+    def append(self, rec) -> None:
+        w = dr.width(rec[3])
+        if self.buf is None:
+            self.parts.append(rec)
+        else:
+            self._write(rec, w)
+        self.size += w
+
+    def reserve(self, capacity: int) -> None:
+        self.buf = [dr.empty(t, capacity) for t in self.types()]
+        self.cap, at = capacity, self.size
+        self.size = 0
+        parts, self.parts = self.parts, []
+        for rec in parts:
+            w = dr.width(rec[3])
+            self._write(rec, w)
+            self.size += w
+        assert self.size == at
+
+    def _write(self, rec, w: int) -> None:
+        if self.size + w > self.cap:
+            cap = max(int(self.cap * RESERVE_GROWTH), self.size + w)
+            log.info("pmint: photon records exceed the reserved %d; growing to %d", self.cap, cap)
+            old, self.buf = self.buf, [dr.empty(t, cap) for t in self.types()]
+            self.cap = cap
+            idx = dr.arange(mi.UInt32, self.size)
+            for b, x in zip(self.buf, old):
+                dr.scatter(b, dr.gather(type(x), x, idx), idx)
+            dr.eval(*self.buf)
+            del old
+        idx = dr.arange(mi.UInt32, w) + dr.opaque(mi.UInt32, self.size)
+        for b, x in zip(self.buf, rec):
+            dr.scatter(b, x, idx)
+        dr.eval(*self.buf)
+
+    def finish(self) -> list:
+        if self.buf is None:
+            # Column by column, each part's column released once copied.
+            cols = []
+            for c in range(4):
+                col = [p[c] for p in self.parts]
+                for p in self.parts:
+                    p[c] = None
+                cols.append(concat(col))
+                del col
+            self.parts = []
+            return cols
+        n = self.size
+        view = lambda x: dr.reshape(x, n, shrink=True)
+        p = self.buf[0]
+        out = [mi.Point3f(view(p.x), view(p.y), view(p.z))] + [view(b) for b in self.buf[1:]]
+        self.buf = None
+        return out
 
 
 def _default_budget() -> int:
@@ -193,8 +366,13 @@ def _default_budget() -> int:
         return 8 << 30
 
 
-def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic_only):
-    """One wavefront chunk of photon paths [offset, offset + n) of the pass."""
+def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic_only, scale,
+                 sink, null=False):
+    """One wavefront chunk of photon paths [offset, offset + n) of the pass; ``sink`` gets its
+    encoded records, one list [position, flux, wi, normal|depth|caustic] per bounce.
+    ``null``: the scene has null BSDF components; a photon sampling one passes through and
+    the pass counts no segment (depth) and no delta scattering (tracing/transport.py)."""
+    scale_o = dr.opaque(mi.Float, scale)
     # One PCG32 stream per global path index (the constructor adds arange(n) to both).
     init = (int(seed) * 0x9E3779B97F4A7C15 + 0x853C49E6748FEA9B) % (1 << 64)
     # PCG32(n, ...) adds arange(n) to both arguments: offset them so stream = global index.
@@ -204,10 +382,11 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
     depth = dr.full(mi.UInt32, 1, n)       # segments travelled when the ray hits
     specular = dr.full(mi.Bool, True, n)   # only delta (or null) scattering so far
     bent = dr.full(mi.Bool, False, n)      # at least one delta reflection/refraction
+    run = dr.zeros(mi.UInt32, n)           # delta scatterings in a row just before the hit
     alive = dr.max(flux, axis=0) > 0
     ctx = mi.BSDFContext(mi.TransportMode.Importance)
-    out, dropped, capped, rays = [], 0, 0, 0
-    dr.eval(ray, flux, rng.state, depth, specular, bent, alive)
+    dropped, capped, clamped, rays = 0, 0, 0, 0
+    dr.eval(ray, flux, rng.state, depth, specular, bent, run, alive)
 
     while True:
         # ----------------------- compact the wavefront -----------------------
@@ -223,7 +402,7 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
             idx = mi.UInt32([i, i])   # built on the host: no kernel of its own
         pad = dr.arange(mi.UInt32, dr.width(idx)) >= dr.opaque(mi.UInt32, live)
         g = lambda x: dr.gather(type(x), x, idx)
-        ray, flux, depth, specular, bent = g(ray), g(flux), g(depth), g(specular), g(bent)
+        ray, flux, depth, specular, bent, run = g(ray), g(flux), g(depth), g(specular), g(bent), g(run)
         rng_state, rng_inc = g(rng.state), g(rng.inc)
         rng = mi.PCG32(rng)
         rng.state, rng.inc = rng_state, rng_inc
@@ -241,38 +420,56 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
         keep = store & finite
         bad = store & ~finite
         n_side = dr.mulsign(si.n, dr.dot(si.n, -ray.d))
-        rec = [si.p, -ray.d, flux, depth, caustic, mi.Normal3f(n_side)]
+        # Encoded in this bounce's kernel: the wavefront's records are 24 bytes per lane.
+        rec = [si.p, encode_flux(flux, scale_o, position_key(si.p)), oct_encode(-ray.d, WI_BITS),
+               pack_normal_depth(n_side, depth, caustic)]
+        over = keep & flux_clamped(flux, scale_o)
 
         # ----------------------- scatter (importance transport) -----------------------
         go = hit & finite
         if caustic_only:
-            go &= ~smooth   # nothing after a non-delta vertex can be a caustic photon
+            # Nothing after a non-delta vertex can be a caustic photon (a null pass through
+            # one, e.g. a mask's cut-outs, is no vertex: checked once sampled, below).
+            go &= (~smooth | has_null(bsdf.flags())) if null else ~smooth
         bs, bsdf_w = bsdf.sample(ctx, si, rng.next_float32(),
                                  mi.Point2f(rng.next_float32(), rng.next_float32()), go)
         flux_new = flux * bsdf_w
         go &= (bs.pdf > 0) & (dr.max(flux_new, axis=0) > 0)
+        if caustic_only and null:
+            go &= ~smooth | is_null_pass(bs)
         # Russian roulette (seed: q = min(1, max Φ_tentative / max Φ)).
         q = dr.minimum(1.0, dr.max(flux_new, axis=0) / dr.maximum(dr.max(flux, axis=0), 1e-30))
         q = dr.select(depth >= rr_depth, q, 1.0)
+        is_delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+        q = dr.select(run >= DELTA_RUN, dr.minimum(q, DELTA_RUN_Q), q)
         go &= rng.next_float32() < q
         n_flux = dr.select(go, flux_new / dr.maximum(q, 1e-30), 0.0)
-        n_specular = specular & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+        n_specular = specular & is_delta   # (a null pass keeps a caustic path caustic)
+        n_run = dr.select(is_delta, run + 1, 0)
+        n_depth = depth + 1   # evaluated below: a lazy chain would grow one op per bounce
+        if null:
+            passed = is_null_pass(bs)
+            n_run = dr.select(passed, run, n_run)
+            n_depth = dr.select(passed, depth, n_depth)
         n_bent = bent | mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaReflection) \
             | mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaTransmission)
-        n_ray = si.spawn_ray(si.to_world(bs.wo))
+        n_ray = spawn_ray(si, si.to_world(bs.wo))
         at_cap = go & (depth >= cap)
         alive = go & (depth < cap)
         # One kernel per bounce: intersection, BSDF sampling and the records to store.
-        dr.eval(keep, bad, at_cap, alive, n_ray, n_flux, rng.state, n_specular, n_bent, *rec)
+        dr.eval(keep, bad, over, at_cap, alive, n_ray, n_flux, rng.state, n_specular, n_bent,
+                n_run, n_depth, *rec)
 
         sidx = dr.compress(keep)
         if dr.width(sidx) > 0:
             rec = [dr.gather(type(x), x, sidx) for x in rec]
             dr.eval(*rec)
-            out.append(rec)
-        n_bad, n_cap = dr.count(bad), dr.count(at_cap)
-        dr.eval(n_bad, n_cap)
+            sink(rec)
+        del rec, si, bsdf   # the wavefront's arrays go before the next bounce's are made
+        n_bad, n_cap, n_over = dr.count(bad), dr.count(at_cap), dr.count(over)
+        dr.eval(n_bad, n_cap, n_over)
         dropped += int(n_bad[0])
         capped += int(n_cap[0])
-        ray, flux, specular, bent, depth = n_ray, n_flux, n_specular, n_bent, depth + 1
-    return out, dropped, (capped if cap == SAFETY_MAX_DEPTH else 0), rays
+        clamped += int(n_over[0])
+        ray, flux, specular, bent, depth, run = n_ray, n_flux, n_specular, n_bent, n_depth, n_run
+    return dropped, (capped if cap == SAFETY_MAX_DEPTH else 0), clamped, rays
