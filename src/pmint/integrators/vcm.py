@@ -62,7 +62,7 @@ import mitsuba as mi
 import numpy as np
 
 from ..params import Params
-from ..scene_info import check_radius_precision, scene_features
+from ..scene_info import check_radius_precision, scene_features, scene_shapes
 from ..search.grid import HashGrid
 from ..support import check_scene
 from ..tracing.photons import SAFETY_MAX_DEPTH
@@ -86,6 +86,13 @@ LAYERS = ("light_tracing", "connection", "merging", "unidirectional")
 # Emitter kinds of the emitter table.
 _AREA, _ENV, _DELTA_POS, _DELTA_DIR = 0, 1, 2, 3
 _NO_PIXEL = 0xFFFFFFFF
+#: In scenes with glossy or diffuse transmission lobes, bit 31 of a light vertex's ``depth``
+#: field says its BSDF has such a lobe (merging then keeps it to its own shape, _merge).
+_TRANS_BIT = 0x80000000
+_DEPTH_MASK = 0x7FFFFFFF
+#: Non-delta transmission lobes.
+_SMOOTH_TRANSMISSION = int(mi.BSDFFlags.GlossyTransmission) | \
+    int(mi.BSDFFlags.DiffuseTransmission)
 # Seed keys of an iteration's random streams.
 _KEY_LIGHT, _KEY_EYE = 0x11A7, 0xE7E0
 
@@ -135,6 +142,9 @@ class EmitterTable:
                 raise ValueError(f"vcm: emitter {em.class_name()} (flags {flags}) is not "
                                  "supported (area, point, spot, directional, constant, envmap are)")
         self.kinds = kind
+        #: An area emitter has a texture without sample_spectrum (VCM._delta_emission).
+        from ..tracing.emission import unsampled_textures
+        self.textured = any(k == _AREA and unsampled_textures(e) for k, e in zip(kind, emitters))
         self.kind = mi.UInt32(kind)
         self.pick = mi.Float(pick)
         self.pos_pdf = mi.Float(pos_pdf)
@@ -520,6 +530,7 @@ class VCM(mi.SamplingIntegrator):
             self._capacity = None
             self._buffer_for = n_light
         self._partials = _reads_uv_partials(scene)
+        self._transmission = _has_smooth_transmission(scene)
         nch = dr.size_v(mi.Spectrum)
         acc = {k: dr.zeros(mi.Spectrum, n_px) for k in ("sum", "sq", *LAYERS)}
         for v in acc.values():
@@ -618,7 +629,8 @@ class VCM(mi.SamplingIntegrator):
             grid = HashGrid(verts.load(("p",), all_verts)["p"], 2.0 * r,
                             table_size=self._table_size)
             # What merging reads, in the grid's order (a cell's vertices are contiguous).
-            merge_fields = ("wi", "n", "p", "beta", "dvcm", "dvm", "depth")
+            merge_fields = ("wi", "n", "p", "beta", "dvcm", "dvm", "depth") + \
+                (("shape",) if self._transmission else ())
             self._sorted = verts.select(grid.order, merge_fields)
         # (in lt mode too: its eye paths see the emitters directly)
         self._eye_pass(scene, film, seed_hash(seed, it, _KEY_EYE), it, seed, verts, grid, layers)
@@ -662,7 +674,7 @@ class VCM(mi.SamplingIntegrator):
         beta_env = w_dir * (math.pi * em.radius ** 2)              # (L_e / p_ω) / p_disk
         # ---------------------- delta emitters: Mitsuba's own emission sampling
         delta = (kind == _DELTA_POS) | (kind == _DELTA_DIR)
-        ray_d, beta_d = ptr.sample_ray(0.0, rng.next_1d(), s2, s3, delta)
+        ray_d, beta_d = self._delta_emission(scene, ptr, idx, rng.next_1d(), s2, s3, delta, n)
         # ---------------------- combine
         ray = mi.Ray3f(ray_d)
         ray.o = dr.select(area, ray_area.o, dr.select(env, ray_env.o, ray_d.o))
@@ -682,6 +694,29 @@ class VCM(mi.SamplingIntegrator):
         infinite = env | (kind == _DELTA_DIR)
         origin = dr.select(area, ps.p, ray.o)    # the vertex itself, not the offset ray origin
         return ray, beta, dvcm, dvc, dvm, infinite, ok, origin
+
+    def _delta_emission(self, scene, ptr, idx, u1, s2, s3, delta, n):
+        """(ray, weight) of ``sample_ray`` at the lanes of delta emitters. One call per delta
+        emitter of the scene (inlined in the kernel; as tracing/emission.py) where they are
+        at most emission.PER_EMITTER_MAX or an area emitter has a texture without
+        ``sample_spectrum``: a vectorised call through ``ptr`` traces the ``sample_ray`` of
+        every emitter alive in the process, and an area emitter's calls
+        ``Texture::sample_spectrum`` (Mitsuba: "not implemented!" for ``checkerboard``).
+        Area emitters never go through ``sample_ray`` here (_start_light samples them)."""
+        from ..tracing.emission import PER_EMITTER_MAX
+        emitters = scene.emitters()
+        deltas = [i for i, k in enumerate(self._emitters.kinds) if k in (_DELTA_POS, _DELTA_DIR)]
+        if len(deltas) > PER_EMITTER_MAX and not self._emitters.textured:
+            return ptr.sample_ray(0.0, u1, s2, s3, delta)
+        ray = dr.zeros(mi.Ray3f, n)
+        beta = dr.zeros(mi.Spectrum, n)
+        for i in deltas:
+            mine = delta & (idx == i)
+            ray_i, beta_i = emitters[i].sample_ray(0.0, u1, s2, s3, mine)
+            ray = mi.Ray3f(dr.select(mine, ray_i.o, ray.o), dr.select(mine, ray_i.d, ray.d),
+                           ray.maxt, ray.time, ray.wavelengths)
+            beta = dr.select(mine, beta_i, beta)
+        return ray, beta
 
     def _light_pass(self, scene, film, seed, n_light, layers, counts) -> LightVertices:
         """Trace the light sub-paths as ONE symbolic loop: connect each non-delta vertex to
@@ -759,8 +794,11 @@ class VCM(mi.SamplingIntegrator):
             if store:
                 slot = dr.scatter_inc(counter, mi.UInt32(0), smooth)
                 ok = smooth & (slot < cap_op)
+                depth_rec = depth
+                if self._transmission:
+                    depth_rec = dr.select(_smooth_transmissive(bsdf), depth | _TRANS_BIT, depth)
                 rec = {**LightVertices.record(si, bsdf, self._partials), "beta": beta, "dvcm": dvcm,
-                       "dvc": dvc, "dvm": dvm, "depth": depth}
+                       "dvc": dvc, "dvm": dvm, "depth": depth_rec}
                 buf.records.store(rec, slot, ok)
                 dr.scatter(path_of, pid, slot, ok)
                 dr.scatter(rank_of, n_path, slot, ok)
@@ -1042,6 +1080,8 @@ class VCM(mi.SamplingIntegrator):
         ok = mi.Bool(smooth)
         si_l, rec = verts.interaction(j, ok, ("beta", "dvcm", "dvc", "depth", "bsdf"))
         beta_l, dvcm_l, dvc_l, depth_l = rec["beta"], rec["dvcm"], rec["dvc"], rec["depth"]
+        if self._transmission:
+            depth_l = depth_l & _DEPTH_MASK
         if self.max_depth != -1:
             ok &= t_op + depth_l + 1 <= dr.opaque(mi.UInt32, self.max_depth)
         d = si_l.p - si.p
@@ -1079,22 +1119,59 @@ class VCM(mi.SamplingIntegrator):
         return dr.select(vis & dr.all(dr.isfinite(value), axis=0), value, 0.0)
 
     def _merge(self, si, bsdf, ctx, grid, beta, dvcm, dvm, smooth, t_op):
-        """Vertex merging with the light vertices within r (report eq. 38, 39)."""
+        """Vertex merging with the light vertices within r (report eq. 38, 39).
+
+        Light vertices arriving from the other side of the surface than the viewer are
+        skipped (the side test), except where the eye vertex's BSDF has a glossy or diffuse
+        transmission lobe: there they are merged through it, f evaluated for the pair (ω of
+        the light vertex on the far side, ω of the eye), in Radiance mode, which holds the
+        1/η² of radiance crossing the interface (β of a light vertex, traced in Importance
+        mode, is flux, which refraction does not scale).
+
+        In scenes with such lobes, a light vertex on a transmissive surface merges only at
+        eye vertices on its own shape, and an eye vertex on one only merges light vertices
+        of its shape: a glass sphere resting on a floor is within r of the floor round
+        the contact point, and the side and edge tests (normals nearly parallel: the
+        floor's and the inside of the sphere's bottom) let the floor's vertices (the
+        sphere's own bright caustic) into the sphere and the sphere's inner vertices onto
+        the floor (measured on support.py's roughdielectric cell: +43 % in bpm, +31 % in
+        vcm, the sphere's pixels +66 %; with this rule alone, without merging through the
+        surface, bpm was -3 %). A small bias of its own where a transmissive object is
+        made of several shapes; it vanishes with r like merging's. Scenes without these
+        lobes compile the merge as before."""
         mis, f, s = self.mis, self._f, self._sorted
         view_side = dr.sign(dr.dot(si.to_world(si.wi), si.n))
         n_view = si.n * view_side
         limit = None if self.max_depth == -1 else dr.opaque(mi.UInt32, self.max_depth) - t_op
+        trans = self._transmission
+        names = ("wi", "n", "p", "beta", "dvcm", "dvm", "depth") + (("shape",) if trans else ())
+        if trans:
+            eye_trans = _smooth_transmissive(bsdf)
+            eye_shape = dr.reinterpret_array(mi.UInt32, si.shape)
 
         def term(i, d2, mask):
-            rec = s.load(("wi", "n", "p", "beta", "dvcm", "dvm", "depth"), i, mask)
+            rec = s.load(names, i, mask)
             wi_l = rec["wi"]
-            ok = mask & (dr.dot(wi_l, si.n) * view_side > 0)
+            same = dr.dot(wi_l, si.n) * view_side > 0
+            depth_l = rec["depth"]
+            n_side = n_view
+            if trans:
+                l_trans = (depth_l & _TRANS_BIT) != 0
+                depth_l = depth_l & _DEPTH_MASK
+                ok = mask & (same | eye_trans)
+                # The normal of the light vertex's side: n_view, or its opposite when it
+                # arrives through the surface.
+                n_side = dr.select(same, n_view, -n_view)
+                ok &= ~(eye_trans | l_trans) | \
+                    (dr.reinterpret_array(mi.UInt32, rec["shape"]) == eye_shape)
+            else:
+                ok = mask & same
             # Convex edges (as pmint.estimators.photon_term): a vertex on the inside of an
             # adjacent face passes the side test; it lies behind the viewer's tangent plane
             # and faces another way (a light in a closed box leaked round its edges).
-            ok &= (dr.dot(rec["n"], n_view) >= 0.5) | (dr.dot(rec["p"] - si.p, n_view) >= 0.0)
+            ok &= (dr.dot(rec["n"], n_side) >= 0.5) | (dr.dot(rec["p"] - si.p, n_side) >= 0.0)
             if limit is not None:
-                ok &= rec["depth"] <= limit
+                ok &= depth_l <= limit
             beta_l, dvcm_l, dvm_l = rec["beta"], rec["dvcm"], rec["dvm"]
             wo = si.to_local(wi_l)
             f_e, pdf_e = bsdf.eval_pdf(ctx, si, wo, ok)
@@ -1171,6 +1248,23 @@ def _rgb(value):
     if mi.is_monochromatic:
         return [value[0]] * 3
     return [value[0], value[1], value[2]]
+
+
+def _has_smooth_transmission(scene) -> bool:
+    """Whether a BSDF of the scene (instances' shape groups included) has a glossy or
+    diffuse transmission lobe."""
+    for shape, _, _ in scene_shapes(scene):
+        bsdf = shape.bsdf()
+        if bsdf is not None and any(int(bsdf.flags(c)) & _SMOOTH_TRANSMISSION
+                                    for c in range(bsdf.component_count())):
+            return True
+    return False
+
+
+def _smooth_transmissive(bsdf) -> mi.Bool:
+    """Per lane: the BSDF has a glossy or diffuse transmission lobe."""
+    return mi.has_flag(bsdf.flags(), mi.BSDFFlags.GlossyTransmission) | \
+        mi.has_flag(bsdf.flags(), mi.BSDFFlags.DiffuseTransmission)
 
 
 def _reads_uv_partials(scene) -> bool:
