@@ -124,8 +124,8 @@ def test_demo_render_reference_compare(installed):
     _run([pmint, "render", "cornell-box", "--res", "16", "--spp", "2", "--integrator", "path",
           "-o", "box.exr"], cwd=work, env=env)
     assert (work / "box.exr").is_file() and (work / "box.png").is_file()
-    r = _run([pmint, "reference", "my_scene.xml", "--spp", "16", "--passes", "2",
-              "-o", "refs/my_ref.exr"], cwd=work, env=env)
+    _run([pmint, "reference", "my_scene.xml", "--spp", "16", "--passes", "2",
+          "-o", "refs/my_ref.exr"], cwd=work, env=env)
     side = json.loads((work / "refs" / "my_ref.json").read_text())
     assert side["runs"] == 2 and side["spp_total"] == 16 and side["integrator"]["type"] == "path"
     assert (work / "refs" / "my_ref.var.exr").is_file()

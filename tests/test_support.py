@@ -236,7 +236,6 @@ def test_textured_area_emitter_power():
     Mitsuba's sample_ray cannot sample: the power is π A mean(L_e) (a checkerboard's mean is
     the mean of its two colours), and photons carry it."""
     from pmint.tracing.emission import emitter_powers, sample_emission
-    import drjit as dr
     scene = mi.load_dict({"type": "scene", "light": {
         "type": "rectangle", "to_world": mi.ScalarTransform4f().scale(0.5),
         "emitter": {"type": "area", "radiance": support.checker(0.2, 0.8)}},

@@ -37,25 +37,20 @@ class UnsupportedScene(ValueError):
 # ---------------------------------------------------------------------- reasons (one each)
 MEDIA = ("participating media are not rendered yet (issue 13): every integrator would ignore "
          "the medium and render a wrong image; render media with Mitsuba's volpath")
-NULL_LOBE = ("its null (pass-through) component is not handled yet: passing through null "
-             "lobes belongs to the transport layer of issue 13 (measured today: mask +5 to "
-             "+22 %, thindielectric -90 % in photonmapper)")
+NULL_LOBE = ("its null (pass-through) component is not handled yet by vcm and bdpt: their "
+             "sub-paths would treat the pass-through as a scattering vertex (measured today: "
+             "mask +1.7 % in vcm; the MIS quantities need the null pass left out, issue 14); "
+             "photonmapper, sppm and ppm render it (tracing/transport.py)")
+NULL_EXOTIC = ("its null component is not tested in any pmint integrator (hair fibres, "
+               "polarizers and retarders are not what null lobes of masks and thin glass are)")
+#: Null-lobe BSDFs the photon-density integrators pass through (tracing/transport.py).
+NULL_HANDLED = ("mask", "thindielectric", "null")
 NULL_ADVICE = {
     "mask": "model the cut-outs as geometry, or render with Mitsuba's path",
     "thindielectric": "use a dielectric slab (two faces), or render with Mitsuba's path",
     "null": "remove the shape (a null surface only bounds a medium)",
     "hair": "use roughdielectric or principled, or render with Mitsuba's path",
 }
-SMOOTH_TRANSMISSION = (
-    "the photon density estimate skips photons that arrive from the other side of the surface "
-    "than the viewer (estimators.photon_term: the seed's side test), so light transmitted "
-    "by a glossy or diffuse transmission lobe is lost (measured: roughdielectric sphere -47 % "
-    "in sppm, -16 % of a lamp-lit image in photonmapper); use dielectric (smooth glass), or "
-    "vcm/bdpt")
-VCM_TRANSMISSION = (
-    "merging at glossy or diffuse transmission vertices is wrong (measured: roughdielectric "
-    "sphere +386 %, principled with spec_trans +48 % against path); bdpt, which does not "
-    "merge, is right; use bdpt, or dielectric (smooth glass)")
 DENSITY = ("photonmapper", "sppm", "ppm")
 SAMPLER_COUNT = ("camera_samples K > 1 must be a count the sampler keeps: it rounds K up (to "
                  "a square, a prime's square) and Film.camera_rays then fails with 'sample_count "
@@ -65,11 +60,6 @@ PM_METER = ("measured -83 % (radiancemeter) and -76 % (distant) against path, ca
 PM_METERS = ("RadianceMeter", "DistantSensorImpl")
 VCM_SENSOR = ("only the pinhole 'perspective' sensor: light tracing and the MIS weights need "
               "its importance function; use photonmapper or sppm for other sensors")
-VCM_TEXTURE = ("vcm's light sub-paths call sample_ray on every emitter, and an area emitter's "
-               "sample_ray calls Texture::sample_spectrum, which Mitsuba does not implement "
-               "for this texture; use a 'bitmap' radiance (which implements it), or "
-               "photonmapper/sppm/ppm (which sample area emitters without it)")
-
 #: Mitsuba class names of the plugins the checks name (class_name() -> plugin name).
 PLUGIN_OF_CLASS = {
     "MaskBSDF": "mask", "ThinDielectric": "thindielectric", "Null": "null", "Hair": "hair",
@@ -125,8 +115,9 @@ def _null_components(bsdf) -> bool:
 
 
 def check_null_lobes(scene: mi.Scene, integrator: str) -> None:
-    """Refuse BSDFs with a null component (mask, thindielectric, null, hair, or a wrapper
-    holding one): pmint's walks treat the pass-through as a scattering event."""
+    """Refuse BSDFs with a null component (or a wrapper holding one) that ``integrator``
+    does not pass through: vcm and bdpt any; photonmapper, sppm and ppm those outside
+    NULL_HANDLED."""
     for shape, inst, _ in scene_shapes(scene):
         bsdf = shape.bsdf()
         if bsdf is None or not _null_components(bsdf):
@@ -135,28 +126,17 @@ def check_null_lobes(scene: mi.Scene, integrator: str) -> None:
         inner = [plugin_name(n) for n in mi.traverse(bsdf).hierarchy
                  if isinstance(n, mi.BSDF) and n is not bsdf and _null_components(n)]
         culprit = inner[-1] if inner else name
+        if integrator in DENSITY and culprit in NULL_HANDLED:
+            continue
+        reason = NULL_LOBE if culprit in NULL_HANDLED else NULL_EXOTIC
         held = f" (holding a '{culprit}')" if culprit != name else ""
         where = f"shape '{shape.id()}'" + (f" in instance '{inst.id()}'" if inst is not None
                                            and inst is not shape else "")
         advice = NULL_ADVICE.get(culprit, "render with Mitsuba's path")
+        if culprit in NULL_HANDLED:
+            advice += ", or with photonmapper, sppm or ppm"
         raise UnsupportedScene(f"{integrator}: BSDF {_describe(bsdf)}{held} of {where}: "
-                               f"{NULL_LOBE}; {advice}")
-
-
-def check_transmission(scene: mi.Scene, integrator: str) -> None:
-    """Photon density integrators and vcm: refuse non-delta transmission lobes."""
-    if integrator not in DENSITY + ("vcm",):
-        return
-    reason = VCM_TRANSMISSION if integrator == "vcm" else SMOOTH_TRANSMISSION
-    lobes = int(mi.BSDFFlags.GlossyTransmission) | int(mi.BSDFFlags.DiffuseTransmission)
-    for shape, inst, _ in scene_shapes(scene):
-        bsdf = shape.bsdf()
-        if bsdf is None or not any(int(bsdf.flags(c)) & lobes for c in range(bsdf.component_count())):
-            continue
-        where = f"shape '{shape.id()}'" + (f" in instance '{inst.id()}'" if inst is not None
-                                           and inst is not shape else "")
-        raise UnsupportedScene(f"{integrator}: BSDF {_describe(bsdf)} of {where} has a glossy "
-                               f"or diffuse transmission lobe: {reason}")
+                               f"{reason}; {advice}")
 
 
 def check_sensor(sensor, integrator: str) -> None:
@@ -168,29 +148,12 @@ def check_sensor(sensor, integrator: str) -> None:
                                f"{VCM_SENSOR}")
 
 
-def check_emitters(scene: mi.Scene, integrator: str) -> None:
-    if integrator not in VCM_FAMILY:
-        return
-    from .tracing.emission import unsampled_textures
-    for em in scene.emitters():
-        if not mi.has_flag(em.flags(), mi.EmitterFlags.Surface):
-            continue
-        bad = unsampled_textures(em)
-        if bad:
-            shape = em.get_shape()
-            raise UnsupportedScene(
-                f"{integrator}: area emitter of shape '{shape.id() if shape else ''}' has a "
-                f"'{plugin_name(bad[0])}' texture: {VCM_TEXTURE}")
-
-
 def check_scene(scene: mi.Scene, sensor, integrator: str) -> None:
     """Everything ``integrator`` refuses in ``scene`` seen by ``sensor``, first found first:
     raises :class:`UnsupportedScene` (a ValueError) naming the plugin, the object and why."""
     check_media(scene, sensor, integrator)
     check_null_lobes(scene, integrator)
-    check_transmission(scene, integrator)
     check_sensor(sensor, integrator)
-    check_emitters(scene, integrator)
 
 
 # ---------------------------------------------------------------------- the table
@@ -603,21 +566,15 @@ def _build_table() -> list:
         Entry("bsdf", "conductor", cell=_sphere_on({"type": "conductor", "material": "Au"})),
         Entry("bsdf", "roughconductor", cell=_sphere_on({"type": "roughconductor", "alpha": 0.2})),
         Entry("bsdf", "dielectric", cell=_sphere_on({"type": "dielectric"})),
-        Entry("bsdf", "roughdielectric", cell=_sphere_on({"type": "roughdielectric", "alpha": 0.2}),
-              refused={**_r(SMOOTH_TRANSMISSION, DENSITY), "vcm": VCM_TRANSMISSION},
-              names=("roughdielectric", "obj")),
+        Entry("bsdf", "roughdielectric", cell=_sphere_on({"type": "roughdielectric", "alpha": 0.2})),
         Entry("bsdf", "thindielectric", cell=_pane_over({"type": "thindielectric"}),
-              refused=_r(NULL_LOBE), names=("thindielectric", "obj")),
+              refused=_r(NULL_LOBE, VCM_FAMILY), names=("thindielectric", "obj")),
         Entry("bsdf", "principled", cell=_sphere_on({"type": "principled", "base_color": rgb(0.7, 0.4, 0.3),
                                                      "metallic": 0.3, "roughness": 0.4})),
         Entry("bsdf", "principled", "spec_trans", cell=_sphere_on({"type": "principled", "spec_trans": 0.7,
-                                                                   "roughness": 0.3}),
-              refused={**_r(SMOOTH_TRANSMISSION, DENSITY), "vcm": VCM_TRANSMISSION},
-              names=("principled", "obj")),
+                                                                   "roughness": 0.3})),
         Entry("bsdf", "principledthin", cell=_pane_over({"type": "principledthin", "roughness": 0.4,
-                                                          "spec_trans": 0.5, "diff_trans": 0.3}),
-              refused={**_r(SMOOTH_TRANSMISSION, DENSITY), "vcm": VCM_TRANSMISSION},
-              names=("principledthin", "obj")),
+                                                          "spec_trans": 0.5, "diff_trans": 0.3})),
         Entry("bsdf", "pplastic", cell=_sphere_on({"type": "pplastic"})),
         Entry("bsdf", "twosided", cell=_pane_over({"type": "twosided", "material": diffuse(0.7)})),
         Entry("bsdf", "blendbsdf", cell=_sphere_on({"type": "blendbsdf", "weight": 0.4,
@@ -630,12 +587,12 @@ def _build_table() -> list:
         Entry("bsdf", "normalmap", cell=_sphere_on({"type": "normalmap", "normalmap": bitmap_texture("normal"),
                                                     "bsdf": diffuse(0.7)})),
         Entry("bsdf", "mask", cell=_pane_over({"type": "mask", "opacity": 0.3, "material": diffuse(0.7)}),
-              refused=_r(NULL_LOBE), names=("mask", "obj")),
-        Entry("bsdf", "null", cell=_pane_over({"type": "null"}), refused=_r(NULL_LOBE), names=("null", "obj")),
-        Entry("bsdf", "hair", cell=_sphere_on({"type": "hair"}), refused=_r(NULL_LOBE), names=("hair", "obj")),
-        Entry("bsdf", "polarizer", cell=_pane_over({"type": "polarizer"}), refused=_r(NULL_LOBE),
+              refused=_r(NULL_LOBE, VCM_FAMILY), names=("mask", "obj")),
+        Entry("bsdf", "null", cell=_pane_over({"type": "null"}), refused=_r(NULL_LOBE, VCM_FAMILY), names=("null", "obj")),
+        Entry("bsdf", "hair", cell=_sphere_on({"type": "hair"}), refused=_r(NULL_EXOTIC), names=("hair", "obj")),
+        Entry("bsdf", "polarizer", cell=_pane_over({"type": "polarizer"}), refused=_r(NULL_EXOTIC),
               names=("polarizer", "obj")),
-        Entry("bsdf", "retarder", cell=_pane_over({"type": "retarder"}), refused=_r(NULL_LOBE),
+        Entry("bsdf", "retarder", cell=_pane_over({"type": "retarder"}), refused=_r(NULL_EXOTIC),
               names=("retarder", "obj")),
         Entry("bsdf", "measured", untested=NO_DATA),
         Entry("bsdf", "measured_polarized", cell=_sphere_on({"type": "measured_polarized"}), mitsuba="needs a spectral variant or a data file"),
@@ -656,8 +613,7 @@ def _build_table() -> list:
         Entry("emitter", "area", "rectangle", edit=_light(_AREA(rgb(20.0), "rectangle"))),
         Entry("emitter", "area", "disk", edit=_light(_AREA(rgb(20.0), "disk"))),
         Entry("emitter", "area", "bitmap radiance", edit=_light(_AREA(bitmap_texture(), "rectangle"))),
-        Entry("emitter", "area", "checkerboard radiance", edit=_light(_AREA(checker(0.3, 1.0), "rectangle")),
-              refused=_r(VCM_TEXTURE, VCM_FAMILY), names=("checkerboard", "lamp")),
+        Entry("emitter", "area", "checkerboard radiance", edit=_light(_AREA(checker(0.3, 1.0), "rectangle"))),
         Entry("emitter", "point", edit=_light({"type": "point", "position": [0.3, 0.8, 2.0], "intensity": rgb(4.0)})),
         Entry("emitter", "spot", edit=_light({"type": "spot", "intensity": rgb(20.0), "cutoff_angle": 40,
                                               "to_world": T().look_at(origin=[0.3, 0.8, 2.5], target=[0, 0, 0], up=[0, 0, 1])})),
