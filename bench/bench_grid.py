@@ -14,6 +14,16 @@ ends with dr.sync_thread(): dr.eval returns before an LLVM kernel has finished.
 Range queries are timed twice: in random query order with ``fn`` gathering a per-point weight
 by original index (the worst case), and with the queries in ``coherent_order`` and the weight
 ``permute``d for ``sorted_index=True`` (what a caller can arrange).
+
+``--knn-n`` (default 1 M, 0 skips) adds issue 12's k-NN figure: ``HashGrid.knn`` k = 50 over
+surface points (random and coherent query order, cell = 2 r_50 and r_max = 1.5 r_50 as above)
+against ``scipy.spatial.cKDTree.query(k=50, workers=2)`` on the same data (``distance_upper_bound``
+= r_max, the same search), and the ratio. ``--cache-lookups`` (default 2 M, 0 skips) times the
+photonmapper's final-gather lookups (``estimators.cached_radiance``: the precomputed irradiance
+of Christensen 1999) on an irradiance cache built by the photonmapper's own ``build_maps`` on
+``scenes/cornell-box-spheres.xml``, at the hits of cosine-distributed rays leaving cache points
+(where gather rays land). Both print the per-kernel times of Dr.Jit's kernel history. ``--baseline old_grid.py`` times
+an older copy of ``src/pmint/search/grid.py`` beside this tree's, interleaved in one process.
 """
 
 from __future__ import annotations
@@ -76,13 +86,194 @@ def timed(fn, repeats):
     return first, best, cpu, out
 
 
+def kernel_times(fn):
+    """Run ``fn`` with Dr.Jit's kernel history on: (result, [(label, lanes, ms)], wall s)."""
+    dr.sync_thread()
+    dr.kernel_history()  # drop older entries
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    t0 = time.perf_counter()
+    try:
+        out = fn()
+        dr.sync_thread()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    wall = time.perf_counter() - t0
+    ks = [(str(h.get("label") or h.get("hash", ""))[:48], int(h.get("size", 0)),
+           float(h.get("execution_time", 0.0))) for h in dr.kernel_history()
+          if h.get("type") == dr.KernelType.JIT]
+    return out, ks, wall
+
+
+def print_kernels(ks, top=4, indent="      "):
+    total = sum(k[2] for k in ks)
+    print(f"{indent}{len(ks)} kernels, {total:.1f} ms; largest:")
+    for lab, size, ms in sorted(ks, key=lambda k: -k[2])[:top]:
+        print(f"{indent}  {ms:8.1f} ms  {size:>9,} lanes  {lab}")
+
+
+def load_grid_modules(baseline):
+    """[(name, HashGrid class)]: this tree's grid, and a baseline copy of grid.py if given."""
+    from pmint.search.grid import HashGrid
+    out = [("current", HashGrid)]
+    if baseline:
+        import importlib.util
+        spec = importlib.util.spec_from_file_location("baseline_grid", baseline)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        out.insert(0, ("baseline", mod.HashGrid))
+    return out
+
+
+def bench_knn(n, nq, repeats, grids, k=50):
+    """Issue 12, item 3: HashGrid.knn against scipy's cKDTree on the same surface points.
+
+    With several grid classes (``--baseline``) the timed runs interleave them (best of
+    ``repeats`` rounds), so that machine load hits them alike."""
+    rng = np.random.default_rng(12)
+    P = surface_points(rng, n)
+    Q = surface_points(rng, nq)
+    r = radius_for("surface", n, k)
+    pos = mi.Point3f(*(mi.Float(c) for c in P.T))
+    q = mi.Point3f(*(mi.Float(c) for c in Q.T))
+    dr.eval(pos, q)
+    print(f"[knn k={k}: {n:,} surface points, {nq:,} queries, cell = 2 r_{k}, "
+          f"r_max = 1.5 r_{k} = {1.5 * r:.4g}]")
+    cases = []
+    for gname, cls in grids:
+        g = cls(pos, 2.0 * r)
+        perm = g.coherent_order(q)
+        qc = dr.gather(mi.Point3f, q, perm)
+        dr.eval(qc)
+        for order, qq in (("random", q), ("coherent", qc)):
+            def f(g=g, qq=qq):
+                rk, c = g.knn(qq, k, 1.5 * r)
+                dr.eval(rk, c)
+                return rk
+            cases.append((gname, order, f))
+    best = {}
+    for _, _, f in cases:  # warm-up (compilation)
+        f()
+    for _ in range(max(repeats, 1)):
+        for gname, order, f in cases:
+            _, t, c, _ = timed(f, 1)
+            if t < best.get((gname, order), (math.inf,))[0]:
+                best[(gname, order)] = (t, c)
+    rk_random = {}
+    for gname, order, f in cases:
+        t, c = best[(gname, order)]
+        rk, ks, _ = kernel_times(f)
+        if order == "random":
+            rk_random[gname] = rk.numpy()
+        print(f"  HashGrid.knn [{gname:8s}] {order:8s} best {t:6.3f} s (cpu {c:6.3f} s) = "
+              f"{nq / t / 1e6:5.2f} M queries/s")
+        print_kernels(ks)
+    try:
+        from scipy.spatial import cKDTree
+    except ImportError:
+        print("  scipy not installed: no cKDTree comparison (pip install scipy)")
+        return
+    tree = cKDTree(P.astype(np.float64))
+    Q64 = Q.astype(np.float64)
+    tk = math.inf
+    for _ in range(max(repeats, 1)):
+        t0 = time.perf_counter()
+        d, _ = tree.query(Q64, k=k, distance_upper_bound=1.5 * r, workers=2)
+        tk = min(tk, time.perf_counter() - t0)
+    dk = d[:, -1]
+    ok = np.isfinite(dk)
+    print(f"  cKDTree.query(k={k}, workers=2)  best {tk:6.3f} s = {nq / tk / 1e6:5.2f} M queries/s")
+    for gname, _ in grids:
+        err = np.abs(rk_random[gname][ok] - dk[ok]) / dk[ok]
+        print(f"  ratio HashGrid [{gname}] / cKDTree: random "
+              f"{tk / best[(gname, 'random')][0]:5.2f}x, coherent "
+              f"{tk / best[(gname, 'coherent')][0]:5.2f}x  (max rel. diff of r_k "
+              f"{err.max():.1e} over {ok.sum():,} queries)")
+
+
+def bench_cache(n_lookups, repeats, scene_file, grids):
+    """The photonmapper's final-gather lookups (precomputed irradiance), standalone."""
+    import dataclasses
+    from pmint.estimators import cached_radiance
+    scene = mi.load_file(scene_file)
+    pm = mi.load_dict({"type": "photonmapper"})
+    t0 = time.perf_counter()
+    maps = pm.build_maps(scene, 0)
+    dr.sync_thread()
+    cache = maps["irradiance_cache"]
+    m = dr.width(cache.position)
+    print(f"[irradiance cache: {os.path.basename(scene_file)}, photonmapper defaults "
+          f"({pm.stats['global_photons_stored']:,} global photons, maps in "
+          f"{time.perf_counter() - t0:.2f} s): {m:,} cache points, radius {cache.radius:.4g}, "
+          f"cell {cache.grid.cell_size:.4g}]")
+    # Gather-ray hits: cosine rays from random cache points (both sides of the surface).
+    rng = np.random.default_rng(5)
+    pick = mi.UInt32(rng.integers(0, m, n_lookups).astype(np.uint32))
+    o = dr.gather(mi.Point3f, cache.position, pick)
+    nrm = dr.gather(mi.Normal3f, cache.normal, pick)
+    s = mi.Point2f(mi.Float(rng.random(n_lookups, dtype=np.float32)),
+                   mi.Float(rng.random(n_lookups, dtype=np.float32)))
+    d = mi.Frame3f(nrm).to_world(mi.warp.square_to_cosine_hemisphere(s))
+    si = scene.ray_intersect(mi.Ray3f(o + 1e-4 * nrm, d))
+    valid = si.is_valid()
+    dr.eval(si, valid)
+    nv = dr.count(valid)[0]
+    cases = []
+    for gname, cls in grids:
+        # The cache's own grid rebuilt by this class (as precompute_irradiance builds it).
+        c2 = dataclasses.replace(cache, grid=cls(cache.position, cache.radius))
+
+        def f(c2=c2):
+            L, found = cached_radiance(c2, si, si.bsdf(), valid)
+            dr.eval(L, found)
+            return found
+        cases.append((gname, f))
+    # The change proposed for estimators.precompute_irradiance: the cache's grid index-free,
+    # its normals and irradiance permuted into grid order (fn's j is then a sorted position).
+    g3 = grids[-1][1](cache.position, cache.radius, index=False)
+    n3, e3 = g3.permute((cache.normal, cache.irradiance))
+    dr.eval(n3, e3)
+    g3.release_order()
+    c3 = dataclasses.replace(cache, position=g3.points, normal=n3, irradiance=e3, grid=g3)
+
+    def f3():
+        L, found = cached_radiance(c3, si, si.bsdf(), valid)
+        dr.eval(L, found)
+        return found
+    cases.append(("current, index-free cache", f3))
+    best = {}
+    for _, f in cases:
+        f()
+    for _ in range(max(repeats, 1)):
+        for gname, f in cases:
+            _, t, c, _ = timed(f, 1)
+            if t < best.get(gname, (math.inf,))[0]:
+                best[gname] = (t, c)
+    for gname, f in cases:
+        t, c = best[gname]
+        found, ks, _ = kernel_times(f)
+        print(f"  cached_radiance [{gname}] best {t:6.3f} s (cpu {c:6.3f} s) = "
+              f"{n_lookups / t / 1e6:5.2f} M lookups/s  ({nv:,} hits, "
+              f"{dr.count(found)[0] / max(nv, 1):.1%} found a cache point)")
+        print_kernels(ks)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--variant", default="llvm_ad_rgb")
     ap.add_argument("--n", type=int, default=4_000_000, help="stored points")
     ap.add_argument("--queries", type=int, default=250_000)
     ap.add_argument("--repeats", type=int, default=1)
-    ap.add_argument("--kinds", default="surface", help="comma list of surface, volume")
+    ap.add_argument("--kinds", default="surface",
+                    help="comma list of surface, volume ('' skips the range/knn sweep)")
+    ap.add_argument("--knn-n", type=int, default=1_000_000,
+                    help="points of the k=50 comparison with scipy (0 skips it)")
+    ap.add_argument("--knn-queries", type=int, default=250_000)
+    ap.add_argument("--cache-lookups", type=int, default=2_000_000,
+                    help="final-gather cache lookups timed (0 skips them)")
+    ap.add_argument("--baseline", default=None,
+                    help="a copy of an older grid.py to time beside this tree's (same process)")
+    ap.add_argument("--cache-scene", default=os.path.join(
+        os.path.dirname(os.path.abspath(__file__)), "..", "scenes", "cornell-box-spheres.xml"))
     args = ap.parse_args()
 
     mi.set_variant(args.variant)
@@ -92,9 +283,15 @@ def main():
     print(f"variant {args.variant}, drjit {dr.__version__}, LLVM {llvm}, "
           f"{dr.thread_count()} threads, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; "
           f"n = {args.n:,} points, {args.queries:,} queries")
+    grids = load_grid_modules(args.baseline)
+    if args.knn_n > 0:
+        bench_knn(args.knn_n, args.knn_queries, args.repeats, grids)
+    if args.cache_lookups > 0:
+        import pmint  # noqa: F401  (registers the integrators)
+        bench_cache(args.cache_lookups, args.repeats, args.cache_scene, grids)
     nq = args.queries
     rng = np.random.default_rng(7)
-    for kind in args.kinds.split(","):
+    for kind in filter(None, args.kinds.split(",")):
         gen = volume_points if kind == "volume" else surface_points
         P = gen(rng, args.n)
         pos = mi.Point3f(*(mi.Float(c) for c in P.T))

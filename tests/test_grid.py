@@ -501,3 +501,54 @@ def test_index_free_grid_answers_like_the_indexed_one():
     assert np.array_equal(np.array(b.sorted_positions.x), np.array(a.sorted_positions.x))
     with pytest.raises(ValueError):
         b.permute(mi.Float(val))
+
+
+def test_indexed_grid_stores_sorted_points_and_order_only():
+    """An indexed grid keeps the sorted points (12 bytes) and the order (4 bytes) per point:
+    ``points[i] == positions[order[i]]``, and ``fn`` of ``range_query`` still receives the
+    original index (read from the order for the points inside only) for every point inside,
+    each exactly once, also where cells share a slot (a tiny table)."""
+    rng = np.random.default_rng(12)
+    n = 5_000
+    P = rng.random((n, 3)).astype(np.float32)
+    keep = rng.random(n) < 0.9
+    for table in (None, 8):
+        g = HashGrid(point3f(P), 0.08, table_size=table, active=mi.Bool(keep))
+        assert not hasattr(g, "_records") or g._records is None
+        order = np.array(g.order)
+        pts = np.stack([np.array(g.points.x), np.array(g.points.y), np.array(g.points.z)], 1)
+        assert np.array_equal(pts, P[order])
+        assert np.array_equal(np.sort(order), np.flatnonzero(keep))
+        Q = rng.random((300, 3)).astype(np.float32)
+        # A weight per original index (j mod 7 + 1): the sum checks which indices fn saw.
+        ids = mi.Float((np.arange(n) % 7 + 1).astype(np.float32))
+        acc, cnt = g.range_query(point3f(Q), 0.05, lambda j, d2, m: dr.gather(mi.Float, ids, j, m),
+                                 mi.Float(0))
+        d2 = exact_d2(P, Q)
+        inside = (d2 <= np.float64(np.float32(0.05)) ** 2) & keep[None, :]
+        band = np.abs(d2 - np.float64(np.float32(0.05)) ** 2) <= BAND * 0.05 ** 2
+        ok = ~(band & keep[None, :]).any(1)
+        assert ok.sum() > 250
+        want_c = inside.sum(1)
+        want_s = (inside * (np.arange(n) % 7 + 1)[None, :]).sum(1)
+        assert np.array_equal(np.array(cnt)[ok], want_c[ok])
+        assert np.allclose(np.array(acc)[ok], want_s[ok], rtol=1e-6)
+
+
+def test_knn_every_list_length_matches_brute_force():
+    """The list pass runs with a list of 4, 8 or KNN_LIST values by the rank left inside the
+    bracket; ranks on each side of each switch (k <= KNN_LIST goes straight to the list pass,
+    larger k through a histogram pass first) and tied distances give the brute force's k-th
+    distance and count."""
+    rng = np.random.default_rng(21)
+    P = rng.random((3000, 3)).astype(np.float32)
+    Q = queries(rng, P, 0.1, n=80)
+    grid = HashGrid(point3f(P), 0.1)
+    for k in (2, 3, 4, 5, 7, 8, 9, 15, 16, 17, 24, 33):
+        check_knn(grid, P, Q, k, 0.15)
+    # Ties: points on an integer lattice (many equal squared distances at every rank).
+    L = np.stack(np.meshgrid(*(np.arange(12, dtype=np.float32),) * 3), -1).reshape(-1, 3) * 0.125
+    Ql = (L[rng.integers(0, len(L), 40)] + 0.0).astype(np.float32)
+    gl = HashGrid(point3f(L), 0.25)
+    for k in (3, 4, 7, 8, 16, 30):
+        check_knn(gl, L, Ql, k, 0.5)

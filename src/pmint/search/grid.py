@@ -16,8 +16,9 @@ Build (sort by slot, count per slot, exclusive prefix sum)
     Dr.Jit's stable LSD radix sort (itself a few counting-sort passes). An atomic placement
     (``scatter_inc``) orders the points of a slot by thread scheduling, so float sums over a
     cell would change from run to run; the radix sort is deterministic, keeps increasing
-    point index within a slot, and measured about 3x faster for 4 M points on LLVM. Each
-    point's 16-byte record (position, original index) is then scattered to its rank.
+    point index within a slot, and measured about 3x faster for 4 M points on LLVM. The grid
+    keeps the sorted points (12 bytes) and the order (original index per sorted position,
+    4 bytes; handed to the caller in the index-free mode) plus 4 bytes per slot.
 
     The slot of a cell is its Morton code inside blocks of ``2^b`` cells per axis, plus
     Teschner et al.'s (2003) hash of the block coordinates (SmallVCM's hash). Neighbouring
@@ -89,6 +90,9 @@ KNN_BINS = 16
 KNN_LIST = 16
 #: Bound on k-NN refinement passes; see :meth:`HashGrid.knn` for what happens past it.
 KNN_MAX_PASSES = 6
+# List passes by rank kk inside the bracket: (kk from, kk to, list length). A list one longer
+# than the rank also tells the count within r_k (no count pass) unless values tie.
+_KNN_LIST_GROUPS = ((1, 3, 4), (4, 7, 8), (8, KNN_LIST, KNN_LIST))
 
 
 # ---------------------------------------------------------------------- helpers
@@ -191,7 +195,7 @@ class HashGrid:
             an empty grid); cell coordinates are measured from it.
         order (mi.UInt32): ``n_points`` lanes, original point indices sorted by slot
             (increasing within a slot); with ``index=False`` until :meth:`release_order`.
-        points (mi.Point3f): with ``index=False``, the stored points in sorted order (the
+        points (mi.Point3f): the stored points in sorted order (with ``index=False`` the
             grid's only per-point array; callers may share it as their positions).
         cell_offsets (mi.UInt32): ``table_size + 1`` lanes; slot ``h`` owns sorted positions
             ``[cell_offsets[h], cell_offsets[h + 1])``. ``cell_start`` / ``cell_end`` are the
@@ -205,8 +209,8 @@ class HashGrid:
         permutes it once with :meth:`permute`, then calls :meth:`release_order`), and every
         query passes ``fn`` the sorted position as ``j`` (as ``sorted_index=True``). The grid
         then holds the sorted points (12 bytes, shareable with the caller) and the slot
-        offsets (4 bytes per slot) only, instead of a 16-byte record (position and original
-        index) and the order (4 bytes) per point: photon maps keep their positions in it."""
+        offsets (4 bytes per slot) only, without the order (4 bytes per point): photon maps
+        keep their positions in it."""
         self._indexed = bool(index)
         self.points = None
         try:
@@ -249,7 +253,6 @@ class HashGrid:
             self.origin = dr.opaque(mi.Point3f, 0.0)
             self._dims = dr.opaque(mi.Vector3i, 0)
             self.order = dr.zeros(mi.UInt32, 0)
-            self._records = dr.zeros(mi.Float, 0)
             self.points = mi.Point3f()
             self.cell_offsets = dr.opaque(mi.UInt32, 0, T + 1)
             return
@@ -284,44 +287,24 @@ class HashGrid:
 
         # ---------------------- Sort points by slot ----------------------
         perm = dr.argsort(slot)  # stable: equal slots keep increasing original index
-        if not self._indexed:
-            # The sorted points alone; the order goes to the caller (release_order).
-            del slot
-            self.points = dr.gather(mi.Point3f, pos, perm)
-            self.order = perm if n == n_in else dr.gather(mi.UInt32, idx, perm)
-            del perm, pos
-            self._records = None
-            dr.eval(self.points, self.order)
-            sorted_slot = self._hash(self._cell_of(self.points))
-            counts = dr.zeros(mi.UInt32, T + 1)
-            dr.scatter_add(counts, mi.UInt32(1), sorted_slot)
-            self.cell_offsets = dr.prefix_sum(counts)
-            dr.eval(self.cell_offsets, self.origin, self._dims)
-            return
-        rank = dr.empty(mi.UInt32, n)
-        dr.scatter(rank, dr.arange(mi.UInt32, n), perm)
-        # One 16-byte record per sorted point (x, y, z, original index bits), read by one
-        # packet gather per loop iteration (measured faster than three or four gathers).
-        # Scattered to its rank, not gathered through perm: one random 16-byte write per
-        # point instead of four random 4-byte reads (measured 25% faster build).
-        self._records = dr.empty(mi.Float, 4 * n)
-        if idx is None:
-            idx = dr.arange(mi.UInt32, n)
-        dr.scatter(self._records, mi.Vector4f(pos.x, pos.y, pos.z,
-                                              dr.reinterpret_array(mi.Float, idx)), rank)
-        dr.eval(self._records)
-        i = dr.arange(mi.UInt32, n)
-        self.order = dr.reinterpret_array(
-            mi.UInt32, dr.gather(mi.Float, self._records, 4 * i + 3))
+        del slot
+        # The sorted points (12 bytes, three float arrays) and the order (4 bytes; with
+        # index=False it goes to the caller, see release_order). Queries read the points
+        # only, and the order only for points inside the radius: this measured 1.3-1.4x
+        # faster than one 16-byte (position, index) record per point read by a packet
+        # gather, for 4 bytes per point less.
+        self.points = dr.gather(mi.Point3f, pos, perm)
+        self.order = perm if n == n_in else dr.gather(mi.UInt32, idx, perm)
+        del perm, pos
+        dr.eval(self.points, self.order)
 
         # ---------------------- Count per slot, exclusive prefix sum ----------------------
-        # Slots recomputed from the sorted records: coherent atomics; integer sums are exact.
-        rec = dr.gather(mi.Vector4f, self._records, i)
-        sorted_slot = self._hash(self._cell_of(mi.Point3f(rec.x, rec.y, rec.z)))
+        # Slots recomputed from the sorted points: coherent atomics; integer sums are exact.
+        sorted_slot = self._hash(self._cell_of(self.points))
         counts = dr.zeros(mi.UInt32, T + 1)
         dr.scatter_add(counts, mi.UInt32(1), sorted_slot)
         self.cell_offsets = dr.prefix_sum(counts)
-        dr.eval(self.order, self.cell_offsets, self.origin, self._dims)
+        dr.eval(self.cell_offsets, self.origin, self._dims)
 
     # ------------------------------------------------------------------ views
 
@@ -345,10 +328,7 @@ class HashGrid:
     @property
     def sorted_positions(self) -> mi.Point3f:
         """``positions[order]``: the stored points in sorted order."""
-        if not self._indexed:
-            return self.points
-        rec = dr.gather(mi.Vector4f, self._records, dr.arange(mi.UInt32, self.n_points))
-        return mi.Point3f(rec.x, rec.y, rec.z)
+        return self.points
 
     def permute(self, values):
         """``values[order]`` for every leaf of a PyTree of per-point arrays.
@@ -462,17 +442,14 @@ class HashGrid:
             # ---------------------- Points at the cursor ----------------------
             for _ in range(unroll):
                 has_pt = j < end
-                if self._indexed:
-                    rec = dr.gather(mi.Vector4f, self._records, j, has_pt)
-                    x = mi.Point3f(rec.x, rec.y, rec.z)
-                else:
-                    x = dr.gather(mi.Point3f, self.points, j, has_pt)
+                x = dr.gather(mi.Point3f, self.points, j, has_pt)
                 cj = self._cell_of(x)
                 own = (cj.x == cell.x) & (cj.y == cell.y) & (cj.z == cell.z)
                 d2 = dr.squared_norm(x - p)
                 mask = has_pt & own & (d2 <= r2)
+                # The original index is read only for points inside (masked gather).
                 idx = j if (sorted_index or not self._indexed) else \
-                    dr.reinterpret_array(mi.UInt32, rec.w)
+                    dr.gather(mi.UInt32, self.order, j, mask)
                 st = step(st, dr.select(has_pt, idx, 0), d2, mask)
                 j = dr.select(has_pt, j + 1, j)
 
@@ -586,8 +563,9 @@ class HashGrid:
 
         Passes: a lane whose rank is above ``KNN_LIST`` runs histogram passes (counts in
         ``KNN_BINS`` sub-brackets) until the rank inside its bracket is at most ``KNN_LIST``,
-        then one list pass (the ``KNN_LIST`` smallest values of the bracket) gives the exact
-        value and, almost always, the count. Typically 2 passes (1 when ``k <= KNN_LIST``).
+        then one list pass (the 4, 8 or ``KNN_LIST`` smallest values of the bracket: the
+        shortest list longer than that rank, or ``KNN_LIST``) gives the exact value and,
+        almost always, the count. Typically 2 passes (1 when ``k <= KNN_LIST``).
         Evaluates between passes: call it outside symbolic loops.
 
         Raises:
@@ -626,8 +604,15 @@ class HashGrid:
             if not dr.any(todo)[0]:
                 break
             last = pass_ == KNN_MAX_PASSES - 1
-            for use_list in (True, False):
-                sel = todo & ((kk <= KNN_LIST) if use_list else (kk > KNN_LIST))
+            # List lanes go to the shortest list that holds rank kk and one more value (so
+            # that the count within r_k is known without a count pass, barring ties): the
+            # list's min/max network dominates a list pass (a 4-list pass measured ~0.6x
+            # the time of a 16-list pass).
+            groups = [(True, lo_l, hi_l, size) for lo_l, hi_l, size in _KNN_LIST_GROUPS]
+            for use_list, kk_lo, kk_hi, size in groups + [(False, KNN_LIST + 1, None, 0)]:
+                sel = todo & (kk >= kk_lo)
+                if kk_hi is not None:
+                    sel &= kk <= kk_hi
                 lanes = dr.compress(sel)
                 if dr.width(lanes) == 0:
                     continue
@@ -635,7 +620,7 @@ class HashGrid:
                 args = (g(mi.Point3f, p), g(mi.Float, lo), g(mi.Float, hi), g(mi.UInt32, kk),
                         k_op)
                 if use_list:
-                    found, rad, c, counted, fewer = self._knn_list_pass(*args)
+                    found, rad, c, counted, fewer = self._knn_list_pass(*args, size)
                 else:
                     found, rad, c, counted, fewer, lo_n, hi_n, kk_n = self._knn_hist_pass(*args)
                     dr.scatter(lo, lo_n, lanes)
@@ -680,12 +665,13 @@ class HashGrid:
         return self._traverse(p, dr.sqrt(hi), hi, st, step, dr.full(mi.Bool, True, n), True,
                               label, _UNROLL_KNN)
 
-    def _knn_list_pass(self, p, lo, hi, kk, k: mi.UInt32):
-        """List pass of :meth:`knn` (lanes with ``kk <= KNN_LIST``): keeps the ``KNN_LIST``
-        smallest ``d2`` of the bracket sorted in registers; the rank-kk entry is the answer.
-        Returns ``(found, r_k, count, counted, fewer)``; ``count`` holds where ``counted``."""
+    def _knn_list_pass(self, p, lo, hi, kk, k: mi.UInt32, size: int = KNN_LIST):
+        """List pass of :meth:`knn` (lanes with ``kk <= size <= KNN_LIST``): keeps the
+        ``size`` smallest ``d2`` of the bracket sorted in registers; the rank-kk entry is the
+        answer. Returns ``(found, r_k, count, counted, fewer)``; ``count`` holds where
+        ``counted``."""
         n = dr.width(p)
-        L = KNN_LIST
+        L = int(size)
 
         def update(small, d2, m):
             v = dr.select(m, d2, dr.inf)
