@@ -242,7 +242,13 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     m = dr.width(idx)
     radius = density_radius(m, area, points_per_lookup, factor=1.0) or r_max
     radius = min(radius, r_max)
-    return IrradianceCache(p, n_o, E, HashGrid(p, radius), radius)
+    # The cache in grid order, its grid index-free: a lookup reads a cell's points, normals
+    # and irradiance from neighbouring memory, and the grid keeps no order (4 B per point less).
+    grid = HashGrid(p, radius, index=False)
+    n_o, E = grid.permute((n_o, E))
+    dr.eval(n_o, E)
+    grid.release_order()
+    return IrradianceCache(grid.points, n_o, E, grid, radius)
 
 
 def cached_radiance(cache: IrradianceCache, si, bsdf, active=True):
