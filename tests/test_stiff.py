@@ -485,33 +485,20 @@ def test_near_specular_rough_conductor_and_dielectric(name):
     """Rough conductor and dielectric at α = 1e-3 (f up to ~1e5) and a rough dielectric at
     0.3 over a floor: finite, and the floor beside the spheres (direct light by emitter
     sampling and the weak indirect light) is what the same scene with the delta BSDFs
-    gives: the α → 0 limit. Integrators that refuse rough dielectrics (pmint.support,
-    docs/support.md: photon density estimates and merging lose or misweight the light they
-    transmit) must say so naming the BSDF; for them the α → 0 limit is checked with the rough
-    conductor alone."""
-    from pmint.support import UnsupportedScene
-
-    def scene(rough, glass_rough=True):
+    gives: the α → 0 limit."""
+    def scene(rough):
         c = {"type": "roughconductor", "alpha": 1e-3} if rough else {"type": "conductor"}
-        g = {"type": "roughdielectric", "alpha": 1e-3} if rough and glass_rough \
-            else {"type": "dielectric"}
-        g2 = {"type": "roughdielectric", "alpha": 0.3} if glass_rough else {"type": "dielectric"}
+        g = {"type": "roughdielectric", "alpha": 1e-3} if rough else {"type": "dielectric"}
         return mi.load_dict({
             "type": "scene", "light": point([0, 0, 3], 10.0),
             "c": {"type": "sphere", "radius": 0.4, "center": [-0.5, 0, 0.4], "bsdf": c},
             "g": {"type": "sphere", "radius": 0.4, "center": [0.5, 0, 0.4], "bsdf": g},
-            "g2": {"type": "sphere", "radius": 0.3, "center": [0, 0.8, 0.3], "bsdf": g2},
+            "g2": {"type": "sphere", "radius": 0.3, "center": [0, 0.8, 0.3],
+                   "bsdf": {"type": "roughdielectric", "alpha": 0.3}},
             "floor": {"type": "rectangle", "to_world": T().scale(3), "bsdf": diffuse([0.5] * 3)},
             "sensor": cam([0, -3, 3], [0, 0, 0], res=8)})
-    try:
-        rough, _ = render(scene(True), name, photons=10_000)
-        glass = True
-    except Exception:
-        raised(UnsupportedScene, "roughdielectric",
-               lambda: render(scene(True), name, photons=10_000))
-        rough, _ = render(scene(True, glass_rough=False), name, photons=10_000)
-        glass = False
-    smooth, _ = render(scene(False, glass_rough=glass), name, photons=10_000)
+    rough, _ = render(scene(True), name, photons=10_000)
+    smooth, _ = render(scene(False), name, photons=10_000)
     # Rows 6-7: floor in front of the spheres (no caustic, no sphere in view).
     a, b = rough[6:, :, 0].mean(), smooth[6:, :, 0].mean()
     assert a > 0 and abs(a / b - 1) < 0.03, (name, a, b)
