@@ -250,6 +250,8 @@ def test_reference_sidecar_mask_is_read(tmp_path):
 
 def test_progress_quiet_without_terminal(monkeypatch):
     monkeypatch.delenv("PMINT_PROGRESS", raising=False)
+    monkeypatch.delenv("CI", raising=False)          # CI runs this suite with CI=true
+    monkeypatch.delenv("PMINT_NO_PROGRESS", raising=False)
     assert not progress.enabled()                  # pytest captures stderr: not a TTY
     with progress.bar(total=3) as b:
         assert b.disable

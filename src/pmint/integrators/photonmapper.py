@@ -27,7 +27,7 @@ from ..support import check_scene
 from ..tracing.photons import trace_photons
 from ..tracing.rays import sample_emitter_visible, spawn_ray
 from ..tracing.transport import (has_delta_scatter, has_null, has_smooth_transmission,
-                                 intersect_past_null, sample_lobes, scene_lobes,
+                                 intersect, sample_lobes, scene_lobes,
                                  SceneLobes)
 from .common import (RNG, Film, accumulator, add_at, begin_render, compact, mis_power,
                      plain_seed, seed_hash)
@@ -368,11 +368,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         max_depth = self.max_specular_depth if max_depth is None else max_depth
         for depth in range(max_depth + 1):
             if si is None or depth > 0:
-                if null:
-                    si, w_null = intersect_past_null(scene, ray, rng)
-                    beta = beta * w_null
-                else:
-                    si = scene.ray_intersect(ray)
+                si, beta = intersect(scene, ray, rng, True, null, beta)
             on_hit(depth, si, beta, lanes)
             valid = si.is_valid()
             bsdf = si.bsdf(ray)
@@ -516,11 +512,7 @@ class PhotonMapper(mi.SamplingIntegrator):
                              null)
         ok = (bs.pdf > 0) & (dr.max(w, axis=0) > 0)
         ray = spawn_ray(si, si.to_world(bs.wo))
-        if null:
-            si_y, w_null = intersect_past_null(scene, ray, rng, ok)
-            w = w * w_null
-        else:
-            si_y = scene.ray_intersect(ray, ok)
+        si_y, w = intersect(scene, ray, rng, ok, null, w)
         ds = mi.DirectionSample3f(scene, si_y, si)
         pdf_e = scene.pdf_emitter_direction(si, ds, ok)
         mis = mis_power(Ng, bs.pdf, Nd, pdf_e)

@@ -59,7 +59,7 @@ from ..tracing import photons as _photons
 from ..tracing.emission import emitter_powers
 from ..tracing.photons import PhotonMap, trace_photons
 from ..tracing.rays import sample_emitter_visible, spawn_ray
-from ..tracing.transport import (has_delta_scatter, intersect_past_null, sample_lobes,
+from ..tracing.transport import (has_delta_scatter, intersect, sample_lobes,
                                  scene_lobes)
 from .common import RNG, Film, begin_render, iteration_count, mis_power, plain_seed, seed_hash
 
@@ -156,11 +156,7 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
             break
         # Opaque: every bounce after the first runs the same kernel, however deep a pass goes.
         seg = dr.opaque(mi.UInt32, segments)
-        if null:
-            si, w_null = intersect_past_null(scene, ray, rng, active)
-            beta = beta * w_null
-        else:
-            si = scene.ray_intersect(ray, active)
+        si, beta = intersect(scene, ray, rng, active, null, beta)
         # ---------------------- Emission seen through the delta chain ----------------------
         if bounce > 0 or not hide_emitters:
             emitted += dr.select(active, beta * si.emitter(scene).eval(si, active), 0.0)
@@ -214,11 +210,7 @@ def direct_at(scene, vp: VisiblePoints, seed: int, max_depth: int,
     bs, w = sample_lobes(bsdf, ctx, si, rng.next_1d(), rng.next_2d(), active, null)
     ok = active & (bs.pdf > 0) & (dr.max(w, axis=0) > 0)
     ray_y = spawn_ray(si, si.to_world(bs.wo))
-    if null:
-        si_y, w_null = intersect_past_null(scene, ray_y, rng, ok)
-        w = w * w_null
-    else:
-        si_y = scene.ray_intersect(ray_y, ok)
+    si_y, w = intersect(scene, ray_y, rng, ok, null, w)
     ds_y = mi.DirectionSample3f(scene, si_y, si)
     pdf_e = scene.pdf_emitter_direction(si, ds_y, ok)
     L += dr.select(ok, w * si_y.emitter(scene).eval(si_y, ok) * mis_power(1, bs.pdf, 1, pdf_e), 0.0)

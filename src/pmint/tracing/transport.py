@@ -126,6 +126,16 @@ def intersect_past_null(scene: mi.Scene, ray: mi.Ray3f, rng, active=True):
     return si, w
 
 
+def intersect(scene: mi.Scene, ray: mi.Ray3f, rng, active, null: bool, beta):
+    """(si, beta): ``scene.ray_intersect`` where the scene has no null components (``null``
+    static, from :func:`scene_lobes`: the kernels stay as they were), else
+    :func:`intersect_past_null` with its weight multiplied into the throughput ``beta``."""
+    if not null:
+        return scene.ray_intersect(ray, active), beta
+    si, w = intersect_past_null(scene, ray, rng, active)
+    return si, beta * w
+
+
 def sample_lobes(bsdf, ctx: mi.BSDFContext, si, sample1, sample2, active, null: bool):
     """``bsdf.sample`` restricted to ``ctx.type_mask`` without the null component: at a
     surface where a ray stopped (:func:`intersect_past_null`), only its other lobes remain.
