@@ -111,19 +111,29 @@ def _check_integrator(name: str) -> None:
                          f"{', '.join(names)}")
 
 
-def cmd_render(args) -> int:
+def _scene_and_params(args):
+    """(scene file, ``--param`` dict) of a command, or None after printing why not (a bad
+    ``--param``, an unknown scene, a missing mesh or texture file)."""
     try:
         params = _plain_params(args.param)
     except ValueError as e:
         print(f"pmint: {e}", file=sys.stderr)
-        return 2
+        return None
     from . import scenes
     try:
         scene_path = scenes.resolve(args.scene)
         scenes.check_dependencies(scene_path)
     except FileNotFoundError as e:
         print(f"pmint: {e}", file=sys.stderr)
+        return None
+    return scene_path, params
+
+
+def cmd_render(args) -> int:
+    found = _scene_and_params(args)
+    if found is None:
         return 2
+    scene_path, params = found
     mi = _setup(args.variant)
     from .reference import scene_defaults
     defaults = scene_defaults(scene_path)
@@ -228,18 +238,10 @@ def cmd_demo(args) -> int:
 
 
 def cmd_reference(args) -> int:
-    try:
-        params = _plain_params(args.param)
-    except ValueError as e:
-        print(f"pmint: {e}", file=sys.stderr)
+    found = _scene_and_params(args)
+    if found is None:
         return 2
-    from . import scenes
-    try:
-        scene_path = scenes.resolve(args.scene)
-        scenes.check_dependencies(scene_path)
-    except FileNotFoundError as e:
-        print(f"pmint: {e}", file=sys.stderr)
-        return 2
+    scene_path, params = found
     _setup(args.variant)
     from .reference import render_reference, DEFAULT_SEED
     spp = None if args.time else (args.spp or 1024)
