@@ -33,6 +33,8 @@ import mitsuba as mi
 from ..util import concat
 from .emission import EmitterPowers, emitter_powers, sample_emission
 from .rays import spawn_ray
+from .media import (SceneMedia, after_surface, emitter_media, free_flight, medium_table,
+                    phase_context, sample_channel, scene_media, spawn_from_medium)
 from .transport import has_null, is_null_pass, scene_lobes
 from .records import (SCALE_HEADROOM_BITS, WI_BITS, decode_flux, encode_flux, flux_clamped,
                       flux_scale_for, oct_decode, oct_encode, pack_normal_depth, position_key,
@@ -89,6 +91,11 @@ class PhotonMap:
     n_rays: int = 0         # rays traced (one per path segment, for speed reports)
     n_clamped: int = 0      # records whose flux exceeded the scale (clamped)
     emitted_flux: list = field(default_factory=list)  # Φ_total per channel
+    #: The volume photons of the same paths (scenes with media; None otherwise): records at
+    #: real medium collisions, flux Φ·σ_s·Tr/p (the power scattered there: Σ_p Φ_p / V
+    #: estimates σ_s times the fluence, tracing/media.py), wi pointing back along the
+    #: photon, depth; the normal word carries no normal.
+    volume: "PhotonMap | None" = None
 
     def __len__(self) -> int:
         return dr.width(self.nd_code) if self.nd_code is not None else 0
@@ -192,7 +199,7 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
                   rr_depth: int = 1, caustic_only: bool = False,
                   powers: EmitterPowers | None = None, chunk_size: int = DEFAULT_CHUNK,
                   memory_budget: int | None = None, name: str = "n_paths",
-                  null: bool | None = None) -> PhotonMap:
+                  null: bool | None = None, media: SceneMedia | None = None) -> PhotonMap:
     """Trace ``n_paths`` photon paths through ``scene`` and return the stored records.
 
     max_depth:    longest path in segments (-1: unbounded, cut at SAFETY_MAX_DEPTH and counted);
@@ -207,6 +214,10 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
                   rest is traced (the running total is checked after every chunk too).
     null:         the scene has null BSDF components (None: from its BSDFs' flags); a pass
                   through one counts no segment (tracing/transport.py).
+    media:        the scene's media (None: :func:`pmint.tracing.media.scene_media`). With
+                  media, photons sample free flights and scatter in them, and the records
+                  of real medium collisions form ``PhotonMap.volume`` (not stored with
+                  ``caustic_only``, whose paths end at their first non-delta vertex).
     """
     n_paths = check_count(name, n_paths)
     if max_depth != -1:
@@ -225,6 +236,10 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
     rec_b = record_bytes(channels)
     if null is None:   # static: null passes are no bounce (tracing/transport.py)
         null = scene_lobes(scene).null
+    if media is None:
+        media = scene_media(scene)
+    # Per emitter, the medium its photons start in (a table gathered by emitter index).
+    em_media = medium_table(emitter_media(scene) + [None]) if media else None
     # The shared exponent's scale: from the emitted flux per path (known before tracing).
     scale = flux_scale_for(max(emitted) / n_paths if emitted else 0.0)
 
@@ -243,17 +258,18 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
     if n_paths > PILOT_PATHS and chunk_size > PILOT_PATHS:
         offsets = [0] + list(range(PILOT_PATHS, n_paths, chunk_size))
     store = _RecordStore()
+    vstore = _RecordStore() if media else None
     n_dropped, n_capped, n_clamped, n_rays = 0, 0, 0, 0
     for i, offset in enumerate(offsets):
         n = (offsets[i + 1] if i + 1 < len(offsets) else n_paths) - offset
         dropped, capped, clamped, rays = _trace_chunk(
             scene, powers, n_paths, offset, n, seed, cap, rr_depth, caustic_only, scale,
-            store.append, null)
+            store.append, null, media, em_media, vstore.append if vstore is not None else None)
         n_rays += rays
         n_dropped += dropped
         n_capped += capped
         n_clamped += clamped
-        stored = store.size
+        stored = store.size + (vstore.size if vstore is not None else 0)
         done = offset + n
         if stored * rec_b * RECORD_PEAK_FACTOR > budget:
             raise refuse(stored, done, "stored")
@@ -264,7 +280,9 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
                              f"{done} paths:")
             # The rest of the pass writes into arrays of the predicted size (+ the pilot's
             # noise): no list of parts and no concatenation, whose copy doubled the peak.
-            store.reserve(int(predicted * (1.0 + RESERVE_MARGIN)) + 1024)
+            for st in (store, vstore):
+                if st is not None:
+                    st.reserve(int(st.size * n_paths // done * (1.0 + RESERVE_MARGIN)) + 1024)
     if n_dropped:
         log.warning("pmint: dropped %d photon records with non-finite flux", n_dropped)
     if n_capped:
@@ -274,14 +292,20 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
         log.warning("pmint: %d photon records had a flux over %g times the emitted flux per "
                     "path and were clamped to it (the records' shared-exponent range)",
                     n_clamped, 2.0 ** SCALE_HEADROOM_BITS)
+    volume = None
+    if vstore is not None:
+        volume = (PhotonMap(*vstore.finish(), n_paths=n_paths, flux_scale=scale,
+                            emitted_flux=emitted) if vstore.size else empty_map(n_paths, emitted))
     if store.size == 0:
-        log.warning("pmint: %d photon paths stored no photon: no path reached a non-delta "
-                    "surface (a scene of only mirrors and glass, or lights facing nothing)",
-                    n_paths)
+        if volume is None or len(volume) == 0:
+            log.warning("pmint: %d photon paths stored no photon: no path reached a non-delta "
+                        "surface (a scene of only mirrors and glass, or lights facing nothing)",
+                        n_paths)
         pm = empty_map(n_paths, emitted)
     else:
         pm = PhotonMap(*store.finish(), n_paths=n_paths, flux_scale=scale, emitted_flux=emitted)
     pm.n_dropped, pm.n_capped, pm.n_rays, pm.n_clamped = n_dropped, n_capped, n_rays, n_clamped
+    pm.volume = volume
     return pm
 
 
@@ -367,18 +391,22 @@ def _default_budget() -> int:
 
 
 def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic_only, scale,
-                 sink, null=False):
+                 sink, null=False, media=None, em_media=None, vsink=None):
     """One wavefront chunk of photon paths [offset, offset + n) of the pass; ``sink`` gets its
     encoded records, one list [position, flux, wi, normal|depth|caustic] per bounce.
     ``null``: the scene has null BSDF components; a photon sampling one passes through and
-    the pass counts no segment (depth) and no delta scattering (tracing/transport.py)."""
+    the pass counts no segment (depth) and no delta scattering (tracing/transport.py).
+    ``media`` (a SceneMedia that is present): photons carry their medium, sample a free
+    flight on every segment and scatter at real collisions (tracing/media.py), whose records
+    go to ``vsink``; ``em_media`` is the table of the emitters' media."""
     scale_o = dr.opaque(mi.Float, scale)
+    has_media = bool(media)
     # One PCG32 stream per global path index (the constructor adds arange(n) to both).
     init = (int(seed) * 0x9E3779B97F4A7C15 + 0x853C49E6748FEA9B) % (1 << 64)
     # PCG32(n, ...) adds arange(n) to both arguments: offset them so stream = global index.
     rng = mi.PCG32(n, initstate=dr.opaque(mi.UInt64, (init + offset) % (1 << 64)),
                    initseq=dr.opaque(mi.UInt64, offset))
-    ray, flux, _ = sample_emission(scene, powers, n_total, rng)
+    ray, flux, em_idx = sample_emission(scene, powers, n_total, rng)
     depth = dr.full(mi.UInt32, 1, n)       # segments travelled when the ray hits
     specular = dr.full(mi.Bool, True, n)   # only delta (or null) scattering so far
     bent = dr.full(mi.Bool, False, n)      # at least one delta reflection/refraction
@@ -386,7 +414,14 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
     alive = dr.max(flux, axis=0) > 0
     ctx = mi.BSDFContext(mi.TransportMode.Importance)
     dropped, capped, clamped, rays = 0, 0, 0, 0
-    dr.eval(ray, flux, rng.state, depth, specular, bent, run, alive)
+    state = [ray, flux, depth, specular, bent, run]
+    if has_media:
+        medium = dr.gather(mi.MediumPtr, em_media, em_idx)
+        channel = sample_channel(rng.next_float32(), media.spectral)
+        state += [medium, channel]
+        pctx = phase_context()
+        pctx.mode = mi.TransportMode.Importance
+    dr.eval(*state, rng.state, alive)
 
     while True:
         # ----------------------- compact the wavefront -----------------------
@@ -402,14 +437,26 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
             idx = mi.UInt32([i, i])   # built on the host: no kernel of its own
         pad = dr.arange(mi.UInt32, dr.width(idx)) >= dr.opaque(mi.UInt32, live)
         g = lambda x: dr.gather(type(x), x, idx)
-        ray, flux, depth, specular, bent, run = g(ray), g(flux), g(depth), g(specular), g(bent), g(run)
+        state = [g(x) for x in state]
+        ray, flux, depth, specular, bent, run = state[:6]
         rng_state, rng_inc = g(rng.state), g(rng.inc)
         rng = mi.PCG32(rng)
         rng.state, rng.inc = rng_state, rng_inc
 
         # ----------------------- intersect: what to store -----------------------
         si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=False)
+        flux0 = flux   # before the free flight: Russian roulette compares against it
+        if has_media:
+            medium, channel = state[6], state[7]
+            # The free flight to the surface: a real collision first, or the surface with
+            # the weight Tr/p (1 in gray homogeneous media).
+            mei, scat, fw = free_flight(medium, ray, si.t, rng, channel, ~pad,
+                                        media.heterogeneous)
+            flux = flux * fw
+            scat &= ~pad
         hit = si.is_valid() & ~pad
+        if has_media:
+            hit &= ~scat
         bsdf = si.bsdf(ray)
         smooth = mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
         caustic = specular & bent   # L S+ so far: a caustic photon
@@ -424,6 +471,16 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
         rec = [si.p, encode_flux(flux, scale_o, position_key(si.p)), oct_encode(-ray.d, WI_BITS),
                pack_normal_depth(n_side, depth, caustic)]
         over = keep & flux_clamped(flux, scale_o)
+        if has_media and not caustic_only:
+            # The scattered flux Φ σ_s Tr/p (σ_s/σ_t = the albedo in gray homogeneous media:
+            # no more than the photon's flux, whatever σ_t; Jensen & Christensen 1998).
+            flux_s = flux * mi.Spectrum(mei.sigma_s)
+            finite_s = dr.all(dr.isfinite(flux_s), axis=0)
+            vkeep = scat & finite_s & (dr.max(flux_s, axis=0) > 0)
+            bad |= scat & ~finite_s
+            vrec = [mei.p, encode_flux(flux_s, scale_o, position_key(mei.p)),
+                    oct_encode(-ray.d, WI_BITS), pack_normal_depth(-ray.d, depth, caustic)]
+            over |= vkeep & flux_clamped(flux_s, scale_o)
 
         # ----------------------- scatter (importance transport) -----------------------
         go = hit & finite
@@ -437,10 +494,25 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
         go &= (bs.pdf > 0) & (dr.max(flux_new, axis=0) > 0)
         if caustic_only and null:
             go &= ~smooth | is_null_pass(bs)
-        # Russian roulette (seed: q = min(1, max Φ_tentative / max Φ)).
-        q = dr.minimum(1.0, dr.max(flux_new, axis=0) / dr.maximum(dr.max(flux, axis=0), 1e-30))
-        q = dr.select(depth >= rr_depth, q, 1.0)
+        wo = si.to_world(bs.wo)
+        n_ray = spawn_ray(si, wo)
         is_delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+        if has_media and not caustic_only:
+            # A real collision scatters: σ_s times the phase function's sampling weight.
+            go_m = scat & finite_s
+            phase = mei.medium.phase_function()
+            wo_m, phase_w, phase_pdf = phase.sample(
+                pctx, mei, rng.next_float32(), mi.Point2f(rng.next_float32(), rng.next_float32()),
+                go_m)
+            flux_m = flux_s * phase_w
+            go_m &= (phase_pdf > 0) & (dr.max(flux_m, axis=0) > 0)
+            flux_new = dr.select(go_m, flux_m, flux_new)
+            n_ray = dr.select(go_m, spawn_from_medium(mei, wo_m), n_ray)
+            is_delta &= ~go_m
+            go |= go_m
+        # Russian roulette (seed: q = min(1, max Φ_tentative / max Φ)).
+        q = dr.minimum(1.0, dr.max(flux_new, axis=0) / dr.maximum(dr.max(flux0, axis=0), 1e-30))
+        q = dr.select(depth >= rr_depth, q, 1.0)
         q = dr.select(run >= DELTA_RUN, dr.minimum(q, DELTA_RUN_Q), q)
         go &= rng.next_float32() < q
         n_flux = dr.select(go, flux_new / dr.maximum(q, 1e-30), 0.0)
@@ -448,28 +520,40 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
         n_run = dr.select(is_delta, run + 1, 0)
         n_depth = depth + 1   # evaluated below: a lazy chain would grow one op per bounce
         if null:
-            passed = is_null_pass(bs)
+            passed = is_null_pass(bs) & hit
             n_run = dr.select(passed, run, n_run)
             n_depth = dr.select(passed, depth, n_depth)
-        n_bent = bent | mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaReflection) \
-            | mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaTransmission)
-        n_ray = spawn_ray(si, si.to_world(bs.wo))
+        n_bent = bent | (hit & (mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaReflection)
+                                | mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaTransmission)))
         at_cap = go & (depth >= cap)
         alive = go & (depth < cap)
+        n_state = [n_ray, n_flux, n_depth, n_specular, n_bent, n_run]
+        if has_media:
+            # Leaving a surface that bounds a medium: the medium of the side it leaves into.
+            n_state += [dr.select(hit, after_surface(si, wo, medium), medium), channel]
         # One kernel per bounce: intersection, BSDF sampling and the records to store.
-        dr.eval(keep, bad, over, at_cap, alive, n_ray, n_flux, rng.state, n_specular, n_bent,
-                n_run, n_depth, *rec)
+        if has_media and not caustic_only:
+            dr.eval(keep, vkeep, bad, over, at_cap, alive, *n_state, rng.state, *rec, *vrec)
+        else:
+            dr.eval(keep, bad, over, at_cap, alive, *n_state, rng.state, *rec)
 
         sidx = dr.compress(keep)
         if dr.width(sidx) > 0:
             rec = [dr.gather(type(x), x, sidx) for x in rec]
             dr.eval(*rec)
             sink(rec)
+        if has_media and not caustic_only:
+            vidx = dr.compress(vkeep)
+            if dr.width(vidx) > 0:
+                vrec = [dr.gather(type(x), x, vidx) for x in vrec]
+                dr.eval(*vrec)
+                vsink(vrec)
+            del vrec, mei
         del rec, si, bsdf   # the wavefront's arrays go before the next bounce's are made
         n_bad, n_cap, n_over = dr.count(bad), dr.count(at_cap), dr.count(over)
         dr.eval(n_bad, n_cap, n_over)
         dropped += int(n_bad[0])
         capped += int(n_cap[0])
         clamped += int(n_over[0])
-        ray, flux, specular, bent, depth, run = n_ray, n_flux, n_specular, n_bent, n_depth, n_run
+        state = n_state
     return dropped, (capped if cap == SAFETY_MAX_DEPTH else 0), clamped, rays
