@@ -4,10 +4,10 @@ One render, many workers. An integrator whose iterations are independent given
 (seed, global iteration index) -- ``sppm``/``ppm`` with ``radius_mode='global'`` (Knaus &
 Zwicker 2011), ``vcm`` and ``bdpt`` -- has a ``render_partial(scene, sensor, seed,
 first_iteration, iterations)`` that returns a mergeable
-:class:`pmint.integrators.sppm.Partial`. The driver splits the global iterations
+:class:`pmint.partial.Partial`. The driver splits the global iterations
 ``[first_iteration, first_iteration + iterations)`` into disjoint chunks, hands them to
 long-lived worker actors (one per CPU worker, or one per GPU), and merges the chunks'
-partials with :func:`pmint.integrators.sppm.merge_partials`. Each worker derives seeds and
+partials with :func:`pmint.partial.merge_partials`. Each worker derives seeds and
 radii from the global index, so the merged result *is* the estimator of one long run::
 
     from pmint.distributed import render_distributed
@@ -50,6 +50,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from .partial import Partial, merge_partials
 
 log = logging.getLogger("pmint")
 
@@ -186,15 +188,6 @@ def _load_scene(mi, spec: dict):
     return mi.load_file(spec["file"], **spec["params"])
 
 
-def _sppm_module():
-    """pmint.integrators.sppm (Partial, merge_partials); it needs a Mitsuba variant."""
-    import importlib
-    import mitsuba as mi
-    if mi.variant() is None:
-        mi.set_variant("llvm_ad_rgb")
-    return importlib.import_module("pmint.integrators.sppm")
-
-
 def _partial_to_dict(p) -> dict:
     return {"sum": p.sum, "sum_sq": p.sum_sq, "count": int(p.count),
             "ranges": [tuple(int(v) for v in r) for r in p.ranges],
@@ -202,7 +195,7 @@ def _partial_to_dict(p) -> dict:
 
 
 def _partial_from_dict(d: dict):
-    return _sppm_module().Partial(d["sum"], d["sum_sq"], d["count"], list(d["ranges"]),
+    return Partial(d["sum"], d["sum_sq"], d["count"], list(d["ranges"]),
                                   d["settings"], d["layers"])
 
 
@@ -560,7 +553,7 @@ class RenderPool:
         results = self.pool.run(jobs, submit, on_result=progress)
         wall = time.perf_counter() - t0
         parts = {k: _partial_from_dict(r["partial"]) for k, r in results.items()}
-        merged = _sppm_module().merge_partials([parts[k] for k in sorted(parts)])
+        merged = merge_partials([parts[k] for k in sorted(parts)])
         if merged.count != iterations or not _ranges_cover(merged.ranges, seed, first, iterations):
             raise RuntimeError(f"pmint.distributed: merged {merged.count} iterations, ranges "
                                f"{merged.ranges}; expected [{first}, {first + iterations})")

@@ -49,7 +49,7 @@ Departures and their reasons (each keeps the estimator unbiased, see the tests):
 
 Iterations are independent given (seed, global iteration index): the radius of iteration i
 (1-based) is r_i = r_1 i^((α-1)/2), and the result of a range of iterations is a mergeable
-:class:`~pmint.integrators.sppm.Partial` (with one layer per technique group).
+:class:`~pmint.partial.Partial` (with one layer per technique group).
 """
 from __future__ import annotations
 
@@ -67,7 +67,7 @@ from ..search.grid import HashGrid
 from ..support import check_scene
 from ..tracing.photons import SAFETY_MAX_DEPTH
 from .common import RNG, Film, begin_render, iteration_count, plain_seed, seed_hash
-from .sppm import Partial
+from ..partial import Partial
 
 #: Automatic merging radius: a disk that receives this many light paths' first hits per
 #: iteration where they land evenly on the non-delta surfaces. Smaller than sppm's 16: VCM
@@ -488,7 +488,7 @@ class VCM(mi.SamplingIntegrator):
     def render_partial(self, scene: mi.Scene, sensor=0, seed: int = 0,
                        first_iteration: int = 0, iterations: int | None = None) -> Partial:
         """Global iterations ``first_iteration`` ... of ``seed`` as a mergeable
-        :class:`~pmint.integrators.sppm.Partial` (layers: the technique groups)."""
+        :class:`~pmint.partial.Partial` (layers: the technique groups)."""
         if first_iteration < 0:
             raise ValueError(f"{self.NAME}: first_iteration must be >= 0, got {first_iteration}")
         sensor = begin_render(scene, sensor)
