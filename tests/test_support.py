@@ -23,7 +23,7 @@ import pmint  # noqa: F401
 from pmint import support
 
 #: Seeds per integrator (renders of each scene); path is cheap, so it gets more.
-SEEDS = {"path": 16, "photonmapper": 8, "sppm": 8, "ppm": 8, "vcm": 8, "bdpt": 8}
+SEEDS = {"path": 16, "volpath": 16, "photonmapper": 8, "sppm": 8, "ppm": 8, "vcm": 8, "bdpt": 8}
 #: Per comparison; about 330 comparisons, so a false alarm in ~0.3 % of full runs.
 ALPHA = 1e-5
 #: Small settings per integrator: (plugin dict, spp). spp: path samples, photonmapper camera
@@ -33,6 +33,7 @@ ALPHA = 1e-5
 DEPTH = 5
 SETTINGS = {
     "path": ({"type": "path", "max_depth": DEPTH}, 64),
+    "volpath": ({"type": "volpath", "max_depth": DEPTH}, 64),   # the media lines' reference
     "photonmapper": ({"type": "photonmapper", "max_depth": DEPTH, "global_photons": 40_000,
                       "caustic_photons": 40_000, "direct_samples": 4, "glossy_samples": 4}, 4),
     "sppm": ({"type": "sppm", "max_depth": DEPTH, "photon_count": 100_000, "camera_samples": 4}, 1),
@@ -109,7 +110,7 @@ def _means(key, build, name: str, entry) -> np.ndarray:
         d, centres = build()
         scene = mi.load_dict(d)
         regions = _cell_regions(scene, centres) if centres else None
-        users = ["path"] + [i for i in support.INTEGRATORS
+        users = [entry.reference] + [i for i in support.INTEGRATORS
                             if entry.status(i)[0] in (support.SUPPORTED, support.LIMITED)]
         for who in users:
             rows = []
@@ -187,7 +188,7 @@ def test_support(entry, integrator):
         assert text in msg, f"the refusal does not give the reason: {msg}"
         return
     key, build, region = _scene_of(entry)
-    ref = _means(key, build, "path", entry)
+    ref = _means(key, build, entry.reference, entry)
     got = _means(key, build, integrator, entry)
     col = 0 if region is None else region
     r, g = ref[:, col], got[:, col]
@@ -257,7 +258,12 @@ def test_textured_area_emitter_power():
 
 
 def test_media_refusal_names_medium_and_shape_in_every_integrator():
+    """photonmapper, vcm and bdpt refuse media, naming the medium and the shape; sppm and
+    ppm render them (their lines of the matrix compare with volpath)."""
     scene = mi.load_dict(support.find("homogeneous (interior of a null-bounded shape)").edit(support.emitter_stage()))
     for name in support.INTEGRATORS:
+        if name in support.MEDIA_INTEGRATORS:
+            support.check_scene(scene, scene.sensors()[0], name)
+            continue
         with pytest.raises(support.UnsupportedScene, match=r"medium 'fog' \(homogeneous\).*shape 'ball'"):
             support.check_scene(scene, scene.sensors()[0], name)

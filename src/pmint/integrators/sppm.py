@@ -44,7 +44,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
@@ -52,6 +52,7 @@ import numpy as np
 
 from ..estimators import delta_context, photon_term, smooth_context
 from ..params import Params
+from ..partial import Partial, merge_partials  # noqa: F401 (pmint.integrators.sppm.Partial)
 from ..scene_info import check_radius_precision, scene_features
 from ..search.grid import HashGrid
 from ..support import check_scene
@@ -59,9 +60,12 @@ from ..tracing import photons as _photons
 from ..tracing.emission import emitter_powers
 from ..tracing.photons import PhotonMap, trace_photons
 from ..tracing.rays import sample_emitter_visible, spawn_ray
+from ..tracing.media import scene_media
 from ..tracing.transport import (has_delta_scatter, intersect, sample_lobes,
                                  scene_lobes)
 from .common import RNG, Film, begin_render, iteration_count, mis_power, plain_seed, seed_hash
+from .sppm_media import (auto_volume_radius, direct_media, gather_volume,
+                         trace_visible_points_media)
 
 log = logging.getLogger("pmint")
 
@@ -93,22 +97,23 @@ def auto_radius(scene: mi.Scene, photon_count: int) -> float:
     return min(cap, math.sqrt(AUTO_RADIUS_PATHS * feat.smooth_area / (math.pi * photon_count)))
 
 
-def global_radius(r1: float, alpha: float, iteration: int) -> float:
-    """Knaus & Zwicker's radius of iteration ``iteration`` (1-based):
+def global_radius(r1: float, alpha: float, iteration: int, dim: int = 2) -> float:
+    """Knaus & Zwicker's radius of iteration ``iteration`` (1-based) for a kernel of
+    dimension ``dim`` (2: surfaces; 3: media, their section 4.3):
 
-        r_i² = r_1² ∏_{k=1}^{i-1} (k + α)/(k + 1) = r_1² Γ(i + α) / (Γ(1 + α) Γ(i + 1))
+        r_i^d = r_1^d ∏_{k=1}^{i-1} (k + α)/(k + 1) = r_1^d Γ(i + α) / (Γ(1 + α) Γ(i + 1))
     """
     lg = math.lgamma(iteration + alpha) - math.lgamma(1.0 + alpha) - math.lgamma(iteration + 1.0)
-    return r1 * math.exp(0.5 * lg)
+    return r1 * math.exp(lg / dim)
 
 
 # ---------------------------------------------------------------------- photon pass
 
 def trace_photon_pass(scene, n_paths: int, seed: int, max_depth: int, rr_depth: int,
-                      powers, null: bool | None = None) -> PhotonMap:
+                      powers, null: bool | None = None, media=None) -> PhotonMap:
     """One iteration's photons (:func:`pmint.tracing.photons.trace_photons`)."""
     return trace_photons(scene, n_paths, seed=seed, max_depth=max_depth, rr_depth=rr_depth,
-                         powers=powers, name="photon_count", null=null)
+                         powers=powers, name="photon_count", null=null, media=media)
 
 
 # ---------------------------------------------------------------------- visible points
@@ -121,23 +126,40 @@ class VisiblePoints:
     found: mi.Bool                # the pixel's path reached a non-delta vertex
     depth: mi.UInt32              # path segments from the camera to it (1: seen directly)
     emitted: mi.Spectrum          # emission seen along the delta chain (camera→S*→emitter)
+    # Scenes with media only (sppm_media.py), else None:
+    volume: object = None         # mi.Bool: the point is a medium collision (``mei``)
+    mei: object = None            # mi.MediumInteraction3f of volume points
+    medium: object = None         # mi.MediumPtr: the medium at the point (surface: the ray's side)
+    channel: object = None        # mi.UInt32: the colour channel of the path's free flights
 
     def take(self, idx) -> VisiblePoints:
-        g = lambda x: dr.gather(type(x), x, idx)
+        g = lambda x: None if x is None else dr.gather(type(x), x, idx)
         return VisiblePoints(g(self.si), g(self.beta), g(self.found), g(self.depth),
-                             g(self.emitted))
+                             g(self.emitted), g(self.volume), g(self.mei), g(self.medium),
+                             g(self.channel))
+
+    @property
+    def on_surface(self) -> mi.Bool:
+        """Found, and on a surface (not a volume point)."""
+        return self.found if self.volume is None else self.found & ~self.volume
 
 
 def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_depth: int,
                          max_specular_depth: int, hide_emitters: bool,
-                         spp: int = 1, null: bool | None = None) -> VisiblePoints:
+                         spp: int = 1, null: bool | None = None, media=None) -> VisiblePoints:
     """``spp`` camera rays per pixel (pixel-major lanes), followed through delta lobes to a
     non-delta vertex.
 
     A vertex with both lobes (e.g. ``plastic``) becomes the visible point or is passed
     through its delta lobe with probability 1/2 each (weight 2): SPPM keeps one visible
-    point per pixel and iteration.
+    point per pixel and iteration. ``media`` (a present SceneMedia): the walk through media
+    of sppm_media.py, with volume visible points.
     """
+    if null is None:   # static: null components are stepped over, not vertices
+        null = scene_lobes(scene).null
+    if media:
+        return trace_visible_points_media(scene, film, seed, pass_index, max_depth,
+                                          max_specular_depth, hide_emitters, spp, null, media)
     _, ray, beta, _ = film.camera_rays(seed, pass_index, spp)
     n = film.n_pixels * spp
     rng = RNG(n, seed_hash(seed, pass_index, 0x5A))
@@ -148,8 +170,6 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
     vp_beta = dr.zeros(mi.Spectrum, n)
     vp_depth = dr.zeros(mi.UInt32, n)
     found = dr.zeros(mi.Bool, n)
-    if null is None:   # static: null components are stepped over, not vertices
-        null = scene_lobes(scene).null
     for bounce in range(max_specular_depth + 1):
         segments = bounce + 1
         if max_depth != -1 and segments > max_depth:
@@ -237,13 +257,14 @@ def gather_photons(photons, grid: HashGrid | None, vp: VisiblePoints, radius,
     si = vp.si
     limit = None if max_depth == -1 else dr.opaque(mi.UInt32, max_depth) - vp.depth
     term = photon_term(photons, si, si.bsdf(), limit, transmission)
+    query = vp.on_surface
 
     def contribution(j, d2, mask):
         value, ok = term(j, mask)
         return value, dr.select(ok, 1.0, 0.0)
 
     (phi, M), _ = grid.range_query(si.p, radius, contribution,
-                                   (mi.Spectrum(0.0), mi.Float(0.0)), vp.found)
+                                   (mi.Spectrum(0.0), mi.Float(0.0)), query)
     return vp.beta * phi, M
 
 
@@ -259,16 +280,18 @@ Spectrum64 = dr.float64_array_t(mi.Spectrum)
 @dataclass
 class PixelState:
     """SPPM's per-pixel statistics (Hachisuka & Jensen 2009), carried across iterations
-    (float64: see Float64 above)."""
+    (float64: see Float64 above). ``dim`` 2: a surface kernel (disc); 3: a volume kernel
+    (ball, sppm_media.py), whose radius shrinks with the cube root of the same ratio."""
     N: object            # Float64, accumulated photon count (after the α reduction)
     R: object            # Float64, search radius (queries take it as float32: :attr:`radius`)
     tau: object          # Spectrum64, accumulated flux Σ β f_r Φ_p, rescaled with the radius
     direct: object       # Spectrum64, Σ over iterations of the direct light and chain emission
+    dim: int = 2
 
     @staticmethod
-    def new(n: int, radius: float) -> PixelState:
+    def new(n: int, radius: float, dim: int = 2) -> PixelState:
         s = PixelState(dr.zeros(Float64, n), dr.full(Float64, radius, n),
-                       dr.zeros(Spectrum64, n), dr.zeros(Spectrum64, n))
+                       dr.zeros(Spectrum64, n), dr.zeros(Spectrum64, n), dim)
         s._opaque()
         return s
 
@@ -282,22 +305,24 @@ class PixelState:
 
             N ← N + αM,  R ← R sqrt((N + αM)/(N + M)),  τ ← (τ + Φ)·R_new²/R_old²
 
-        ``ratio`` = R_new²/R_old² ≤ 1 (1 where M = 0, then Φ = 0 too): R never grows.
+        ``ratio`` = R_new²/R_old² ≤ 1 (1 where M = 0, then Φ = 0 too): R never grows. In 3D
+        the ratio is R_new³/R_old³ (Knaus & Zwicker 2011, d = 3).
         """
         M = Float64(M)
         has = M > 0
         N_new = self.N + alpha * M
         ratio = dr.select(has, N_new / dr.maximum(self.N + M, 1e-300), 1.0)
-        self.R = self.R * dr.minimum(dr.sqrt(ratio), 1.0)
+        shrink = dr.sqrt(ratio) if self.dim == 2 else dr.cbrt(ratio)
+        self.R = self.R * dr.minimum(shrink, 1.0)
         self.tau = (self.tau + Spectrum64(phi)) * ratio
         self.N = N_new
         self.direct = self.direct + Spectrum64(direct)
         self._opaque()
 
     def radiance(self, iterations: int) -> mi.Spectrum:
-        """L = direct / n + τ / (n π R²) after n iterations."""
+        """L = direct / n + τ / (n π R²) after n iterations (3D: τ / (n (4/3) π R³))."""
         n = dr.opaque(Float64, float(iterations))
-        photon = self.tau / dr.maximum(n * dr.pi * dr.square(self.R), 1e-300)
+        photon = self.tau / dr.maximum(n * kernel_measure(self.R, self.dim), 1e-300)
         return mi.Spectrum(self.direct / n + dr.select(self.R > 0, photon, 0.0))
 
     def _opaque(self):
@@ -305,75 +330,9 @@ class PixelState:
         dr.make_opaque(self.N, self.R, self.tau, self.direct)
 
 
-# ---------------------------------------------------------------------- mergeable results
-
-@dataclass
-class Partial:
-    """Self-contained result of global-radius iterations (Knaus & Zwicker 2011).
-
-    Iterations are independent given their index, so results of runs over disjoint
-    iteration ranges (other processes, machines) merge by adding: :func:`merge_partials`.
-    Arrays are float64 numpy, H x W x C (C spectral channels: 3 in RGB, 1 in mono).
-    """
-    sum: np.ndarray        # Σ_i x_i per pixel and channel
-    sum_sq: np.ndarray     # Σ_i x_i²
-    count: int             # iterations
-    ranges: list = field(default_factory=list)   # (seed, first iteration, iterations) merged
-    settings: dict = field(default_factory=dict)  # what must agree for a merge
-    #: Extra per-pixel sums that merge by adding like ``sum`` (vcm: one image per technique
-    #: group), name -> H x W x C float64 array; :meth:`layer` gives their mean.
-    layers: dict = field(default_factory=dict)
-
-    def layer(self, name: str) -> np.ndarray:
-        """The mean of the extra layer ``name`` over the iterations."""
-        return self.layers[name] / max(self.count, 1)
-
-    def mean(self) -> np.ndarray:
-        """The image: the average of the iterations' estimates."""
-        return self.sum / max(self.count, 1)
-
-    def variance(self) -> np.ndarray:
-        """Estimated variance of :meth:`mean` per value: s² / n with s² the sample variance
-        of the iterations (inf for fewer than 2). The iterations' radii differ, so their
-        expectations do too and s² also holds that spread: too large on average, not too
-        small. Bias is not included."""
-        n = self.count
-        if n < 2:
-            return np.full_like(self.sum, np.inf)
-        s2 = np.maximum(self.sum_sq - self.sum * self.sum / n, 0.0) / (n - 1)
-        return s2 / n
-
-
-def merge_partials(parts) -> Partial:
-    """Merge :class:`Partial` results of global-radius runs: sums, sums of squares and
-    counts add. Raises ValueError when settings or image shapes differ, or when two parts
-    share a (seed, iteration): those are the same samples, not independent ones."""
-    parts = list(parts)
-    if not parts:
-        raise ValueError("merge_partials(): nothing to merge")
-    first = parts[0]
-    seen = set()
-    for p in parts:
-        if p.settings != first.settings:
-            diff = {k: (first.settings.get(k), p.settings.get(k))
-                    for k in set(first.settings) | set(p.settings)
-                    if first.settings.get(k) != p.settings.get(k)}
-            raise ValueError(f"merge_partials(): settings differ: {diff}")
-        if p.sum.shape != first.sum.shape:
-            raise ValueError(f"merge_partials(): image shapes differ: {p.sum.shape} vs {first.sum.shape}")
-        for seed, start, count in p.ranges:
-            for it in (range(start, start + count)):
-                if (seed, it) in seen:
-                    raise ValueError(f"merge_partials(): iteration {it} of seed {seed} appears "
-                                     "twice (identical samples)")
-                seen.add((seed, it))
-        if set(p.layers) != set(first.layers):
-            raise ValueError(f"merge_partials(): layers differ: {sorted(p.layers)} vs "
-                             f"{sorted(first.layers)}")
-    return Partial(sum(p.sum for p in parts), sum(p.sum_sq for p in parts),
-                   sum(p.count for p in parts), [r for p in parts for r in p.ranges],
-                   dict(first.settings),
-                   {k: sum(p.layers[k] for p in parts) for k in first.layers})
+def kernel_measure(r, dim: int):
+    """The disc's area π r² (dim 2) or the ball's volume (4/3) π r³ (dim 3)."""
+    return dr.pi * dr.square(r) if dim == 2 else (4.0 / 3.0 * dr.pi) * r * dr.square(r)
 
 
 # ---------------------------------------------------------------------- the integrators
@@ -400,6 +359,7 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
         self.max_specular_depth = p.int("max_specular_depth", 8, 0)
         self.camera_samples = p.int("camera_samples", 1, 1)
         self.hide_emitters = p.bool("hide_emitters", False)
+        self.volume_radius = p.float("volume_radius", 0.0, 0.0)
         p.finish()
         wrong = {"per_pixel": "global_alpha", "global": "alpha"}[self.radius_mode]
         if wrong in props:
@@ -453,14 +413,25 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
         t0 = time.perf_counter()
         deadline = t0 + self.timeout if self.timeout > 0 else None
         per_pixel = self.radius_mode == "per_pixel"
-        r0 = self.initial_radius or auto_radius(scene, self.photon_count)
         n_px = film.n_pixels
         feat = scene_features(scene)
+        if not math.isfinite(feat.radius) and (not self.initial_radius or (
+                scene_media(scene) and not self.volume_radius)):
+            # No shape gives the scene a size (e.g. a light in an unbounded medium).
+            raise ValueError(
+                f"{self.NAME}: the scene has no shapes, so an automatic search radius has no "
+                "scale: set 'initial_radius'" + (" and 'volume_radius'" if scene_media(scene)
+                                                 else "") + " (scene units)")
+        r0 = self.initial_radius or auto_radius(scene, self.photon_count)
         self._lobes = scene_lobes(scene)
+        self._media = media = scene_media(scene)
+        rv0 = (self.volume_radius or auto_volume_radius(scene, self.photon_count,
+                                                         AUTO_RADIUS_MAX * feat.radius)) \
+            if media else 0.0
         # A photon needs at least one segment from its visible point to the camera.
         photon_depth = -1 if self.max_depth == -1 else self.max_depth - 1
-        trace = photon_depth != 0 and feat.n_emitters > 0 and feat.has_smooth
-        if feat.n_emitters == 0 or not feat.has_smooth:
+        trace = photon_depth != 0 and feat.n_emitters > 0 and (feat.has_smooth or bool(media))
+        if feat.n_emitters == 0 or not (feat.has_smooth or media):
             log.info("%s: no photons traced (%s)", self.NAME, "the scene has no emitter"
                      if feat.n_emitters == 0 else "no non-delta BSDF: photons cannot be stored")
         # Estimated once per render (it samples every emitter), not once per photon pass.
@@ -470,23 +441,31 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
                         self.NAME)
             trace = False
         self.state = state = PixelState.new(n_px, r0) if per_pixel else None
+        #: Per-pixel mode in media: the volume kernel's statistics (sppm_media.py).
+        self.state_volume = state_v = PixelState.new(n_px, rv0, 3) if per_pixel and media \
+            else None
         acc_sum, acc_sq = dr.zeros(Spectrum64, n_px), dr.zeros(Spectrum64, n_px)   # float64
         dr.make_opaque(acc_sum, acc_sq)   # not literals, or iteration 2 compiles anew
         self.partial = None
         fixed = (trace_visible_points(scene, film, seed, 0, self.max_depth,
                                       self.max_specular_depth, self.hide_emitters,
-                                      null=self._lobes.null)
+                                      null=self._lobes.null, media=media)
                  if self.FIXED_EYE_PASS else None)
-        times, done, stopped_by, mean_r = [], 0, "iterations", r0
+        times, done, stopped_by, mean_r, mean_rv = [], 0, "iterations", r0, rv0
         # Radii below the float32 position precision: warned once, at the start or when the
         # shrinking radius gets there (the scene far from the origin, or a tiny radius).
         precision_warned = trace and check_radius_precision(feat, self.NAME, "initial radius", r0)
-        self._table_size = None
+        self._table_size = self._table_size_v = None
         counts = {"photons_stored": 0, "photons_dropped": 0, "paths_capped": 0}
+        if media:
+            counts["volume_photons_stored"] = 0
 
         def current():
             if per_pixel:
-                return state.radiance(done)
+                L = state.radiance(done)
+                if state_v is not None:   # (its direct sum stays 0: the surface state has it)
+                    L += state_v.radiance(done)
+                return L
             return mi.Spectrum(acc_sum / dr.opaque(Float64, float(max(done, 1))))
 
         while n_max is None or done < n_max:
@@ -496,10 +475,13 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
             K = self.camera_samples
             vp = fixed if fixed is not None else trace_visible_points(
                 scene, film, seed, it, self.max_depth, self.max_specular_depth,
-                self.hide_emitters, K, self._lobes.null)
+                self.hide_emitters, K, self._lobes.null, media)
             # ---------------------- Direct illumination ----------------------
             direct = mi.Spectrum(vp.emitted)
-            if self.direct == "emitter":
+            if self.direct == "emitter" and media:
+                direct += direct_media(scene, vp, seed_hash(seed, it, _KEY_DIRECT),
+                                       self.max_depth, self._lobes.null, media)
+            elif self.direct == "emitter":
                 direct += direct_at(scene, vp, seed_hash(seed, it, _KEY_DIRECT), self.max_depth,
                                     self._lobes.null)
             if K > 1:
@@ -508,27 +490,40 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
                 direct = dr.block_sum(direct, K) / K
                 vp = vp.take(dr.arange(mi.UInt32, n_px) * K)
             # ---------------------- Trace photons and accumulate contributions ----------------------
+            radius_v = None
             if per_pixel:
                 radius = state.radius
-                r_sum, k = dr.sum(dr.select(vp.found, radius, 0.0)), dr.count(vp.found)
-                dr.eval(r_sum, k)
-                mean_r = float(r_sum[0]) / int(k[0]) if int(k[0]) else mean_r
+                mean_r = _mean_radius(radius, vp.on_surface, mean_r)
+                if media:
+                    radius_v = state_v.radius
+                    mean_rv = _mean_radius(radius_v, vp.found & vp.volume, mean_rv)
             else:
                 mean_r = global_radius(r0, self.global_alpha, it + 1)
                 radius = dr.opaque(mi.Float, mean_r)
+                if media:
+                    mean_rv = global_radius(rv0, self.global_alpha, it + 1, 3)
+                    radius_v = dr.opaque(mi.Float, mean_rv)
             if trace and not precision_warned:
                 precision_warned = check_radius_precision(
                     feat, self.NAME, f"mean radius at iteration {it + 1}", mean_r)
+            zero = lambda: (dr.zeros(mi.Spectrum, n_px), dr.zeros(mi.Float, n_px))
+            (phi, M), (phi_v, M_v) = zero(), zero()
             if trace:
-                phi, M = self._photon_pass(scene, powers, vp, radius, mean_r,
-                                           seed_hash(seed, it, _KEY_PHOTONS), photon_depth, counts)
-            else:
-                phi, M = dr.zeros(mi.Spectrum, n_px), dr.zeros(mi.Float, n_px)
+                (phi, M), vol = self._photon_pass(
+                    scene, powers, vp, radius, mean_r, seed_hash(seed, it, _KEY_PHOTONS),
+                    photon_depth, counts, radius_v, mean_rv)
+                if vol is not None:
+                    phi_v, M_v = vol
             # ---------------------- Update pixel values from this pass's photons ----------------------
             if per_pixel:
                 state.update(direct, phi, M, self.alpha)
+                if media:
+                    state_v.update(dr.zeros(mi.Spectrum, n_px), phi_v, M_v, self.alpha)
             else:
-                x = Spectrum64(direct + phi / (dr.pi * dr.square(radius)))
+                x = direct + phi / (dr.pi * dr.square(radius))
+                if media:
+                    x += phi_v / kernel_measure(radius_v, 3)
+                x = Spectrum64(x)
                 acc_sum, acc_sq = acc_sum + x, acc_sq + dr.square(x)
                 dr.make_opaque(acc_sum, acc_sq)
             done += 1
@@ -541,6 +536,7 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
                 "iterations": done, "first_iteration": first, "seed": seed,
                 "photon_paths": done * self.photon_count if trace else 0, **counts,
                 "initial_radius": r0, "mean_radius": mean_r, "time_s": now - t0,
+                **({"initial_volume_radius": rv0, "mean_volume_radius": mean_rv} if media else {}),
                 "iteration_times_s": times, "stopped_by": stopped_by,
             }
             log.info("%s: iteration %d%s, %d photon paths, %.3f s (total %.2f s), mean radius %.4g",
@@ -570,18 +566,25 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
                  "direct": self.direct, "max_depth": self.max_depth, "rr_depth": self.rr_depth,
                  "max_specular_depth": self.max_specular_depth,
                  "camera_samples": self.camera_samples,
-                 "hide_emitters": self.hide_emitters, "shape": shape})
+                 "hide_emitters": self.hide_emitters, "shape": shape,
+                 **({"initial_volume_radius": rv0} if media else {})})
         return current()
 
-    def _photon_pass(self, scene, powers, vp, radius, mean_r, seed, photon_depth, counts):
-        """Trace one photon pass and gather it at the visible points: (Φ, M)."""
+    def _photon_pass(self, scene, powers, vp, radius, mean_r, seed, photon_depth, counts,
+                     radius_v=None, mean_rv=0.0):
+        """Trace one photon pass and gather it at the visible points: ((Φ, M), volume) with
+        volume = (Φ_v, M_v) at the volume visible points in scenes with media, else None."""
         pm = trace_photon_pass(scene, self.photon_count, seed, photon_depth, self.rr_depth, powers,
-                               self._lobes.null)
+                               self._lobes.null, self._media)
         counts["photons_dropped"] += pm.n_dropped
         counts["paths_capped"] += pm.n_capped
+        n = dr.width(vp.found)
+        vol = None
+        if pm.volume is not None:
+            vol = self._gather_volume(pm.volume, vp, radius_v, mean_rv, counts)
+        pm.volume = None
         if len(pm) == 0:
-            n = dr.width(vp.found)
-            return dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
+            return (dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)), vol
         # Emitter sampling has the paths of the depth-1 photons already.
         keep = pm.depth > 1 if self.direct == "emitter" else None
         # The table size is fixed by the first pass: Dr.Jit bakes it into the grid's counting
@@ -599,11 +602,34 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
         phi, M = gather_photons(pm, grid, vp, radius, self.max_depth,
                                 self._lobes.smooth_transmission)
         dr.eval(phi, M)
+        return (phi, M), vol
+
+    def _gather_volume(self, pv, vp, radius_v, mean_rv, counts):
+        """(Φ_v, M_v) of one pass's volume photons ``pv`` (sppm_media.py)."""
+        n = dr.width(vp.found)
+        if len(pv) == 0:
+            return dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
+        keep = pv.depth > 1 if self.direct == "emitter" else None
+        if self._table_size_v is None:
+            self._table_size_v = max(len(pv), 1024)
+        grid = HashGrid(pv.position, 2.0 * mean_rv, table_size=self._table_size_v, active=keep,
+                        index=False)
+        pv = pv.in_grid_order(grid)
+        counts["volume_photons_stored"] += grid.n_points
+        phi, M = gather_volume(pv, grid, vp, radius_v, self.max_depth)
+        dr.eval(phi, M)
         return phi, M
 
     def to_string(self):
         return (f"{type(self).__name__}[photon_count={self.photon_count}, "
                 f"radius_mode={self.radius_mode}, direct={self.direct}]")
+
+
+def _mean_radius(radius, mask, previous: float) -> float:
+    """The mean of the per-pixel ``radius`` over ``mask`` (``previous`` where none)."""
+    r_sum, k = dr.sum(dr.select(mask, radius, 0.0)), dr.count(mask)
+    dr.eval(r_sum, k)
+    return float(r_sum[0]) / int(k[0]) if int(k[0]) else previous
 
 
 def _develop(film: Film, L) -> mi.TensorXf:
@@ -679,6 +705,20 @@ _DOC_PARAMS = r"""
      * - hide_emitters
        - |bool|
        - Hide directly visible emitters. (Default: false)
+     * - volume_radius
+       - |float|
+       - Scenes with participating media: initial radius of the volume kernel (a ball
+         around visible points in a medium, sppm_media.py); 0 chooses
+         r = (16 V / ((4/3) π photon_count))^(1/3) with V the scene's bounding-box volume,
+         at most 0.05 x the bounding-sphere radius. It shrinks as r_i³ ∝ i^(α-1) (Knaus &
+         Zwicker 2011, d = 3) in both radius modes. (Default: 0)
+
+    Participating media (``homogeneous``, ``heterogeneous``; any phase function; media
+    bounded by ``null`` or dielectric surfaces; the sensor inside a medium) are rendered
+    with volume photons: camera paths sample free flights and make their visible point
+    at a real collision in a medium, where the volume photons within the ball estimate the
+    in-scattered light (integrators/sppm_media.py). A scene without media runs the same
+    kernels as before.
 
     One iteration is one camera sample per pixel and one photon pass; the image is the
     per-pixel estimate developed with a box filter, whatever the film's filter. Progress:

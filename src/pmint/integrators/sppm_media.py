@@ -1,0 +1,217 @@
+"""SPPM and PPM in participating media (issue 13): volume visible points.
+
+The estimator chosen (one of the two the issue allows): camera paths sample free flights in
+media (tracing/media.py), and a path whose flight ends in a real collision before its next
+surface makes its visible point there, in the medium, as a diffuse surface would. At such a
+point x with throughput β (the free flight's Tr/p, without σ_s) the radiance scattered
+towards the camera, σ_s(x) L_s(x, ω), is estimated from the volume photons within a ball
+of radius R (Jensen & Christensen 1998, "Efficient simulation of light transport in scenes
+with participating media using photon maps", eq. 13 times σ_s; the photons carry the
+scattered flux Φ σ_s Tr/p, tracing/photons.py)
+
+    σ_s L_s(x, ω) ≈ Σ_p f_p(x, ω, ω_p) Φ_p / ((4/3) π R³),
+
+which stays finite for any σ_t (σ_s/σ_t ≤ 1 enters the photons, 1/σ_t the camera weight).
+A pixel accumulates Φ_v = β Σ_p f_p Φ_p and M_v photons per iteration, in statistics of
+its own beside the surface ones (a pixel's visible point lies on a surface in some
+iterations and in a medium in others; each kind's statistics see only their own photons,
+and both divide by every iteration, so their sum estimates the pixel). The radius of a 3D
+kernel shrinks as in Knaus & Zwicker 2011 (section 4.3, d = 3): per pixel,
+
+    N ← N + αM,  R ← R ((N + αM)/(N + M))^(1/3),  τ ← (τ + Φ)(N + αM)/(N + M),
+
+(Hachisuka & Jensen's rule with the volume ratio R_new³/R_old³ in place of the area
+ratio), and in the global mode r_i³ = r_1³ ∏_{k<i} (k + α)/(k + 1), i.e. r_i ∝ i^((α-1)/3).
+tests/test_media.py checks that the error falls with the iterations.
+
+Direct light at a volume visible point (``direct=emitter``) is emitter sampling through
+the media (transmittance) with phase-function sampling, power-heuristic MIS (volpath's
+next event estimation); volume photons of depth 1 are then left out, as surface ones are.
+"""
+from __future__ import annotations
+
+import math
+
+import drjit as dr
+import mitsuba as mi
+
+from ..estimators import delta_context, smooth_context
+from ..tracing.media import (after_surface, channel_of, phase_context, sample_channel,
+                             sample_emitter_medium, sensor_medium, spawn_from_medium,
+                             walk_to_event)
+from ..tracing.rays import spawn_ray
+from ..tracing.transport import has_delta_scatter, sample_lobes
+from .common import RNG, mis_power, seed_hash
+
+#: Automatic initial radius of the volume kernel: a ball holding this many photon paths'
+#: collisions per iteration where they fill the scene's bounding box evenly.
+AUTO_VOLUME_PATHS = 16.0
+
+
+def auto_volume_radius(scene: mi.Scene, photon_count: int, cap: float) -> float:
+    """r_0 = (K V / ((4/3) π N))^(1/3) with V the scene's bounding-box volume, N the photon
+    paths of one iteration, K = AUTO_VOLUME_PATHS, at most ``cap`` (the surface radius cap):
+    a conservative start (photons crowd where the medium and the light are) that depends on
+    the scene and the parameters only."""
+    bb = scene.bbox()
+    ext = [max(float(bb.max[i] - bb.min[i]), 1e-6) for i in range(3)]
+    v = ext[0] * ext[1] * ext[2]
+    return min(cap, (AUTO_VOLUME_PATHS * v / (4.0 / 3.0 * math.pi * photon_count)) ** (1.0 / 3.0))
+
+
+def trace_visible_points_media(scene, film, seed: int, pass_index: int, max_depth: int,
+                               max_specular_depth: int, hide_emitters: bool, spp: int,
+                               null: bool, media):
+    """:func:`pmint.integrators.sppm.trace_visible_points` for scenes with media: the camera
+    rays start in the sensor's medium, every segment samples a free flight, a real
+    collision makes a volume visible point (``vp.volume``)."""
+    from .sppm import VisiblePoints
+    _, ray, beta, _ = film.camera_rays(seed, pass_index, spp)
+    n = film.n_pixels * spp
+    rng = RNG(n, seed_hash(seed, pass_index, 0x5A))
+    channel = sample_channel(rng.next_1d(), media.spectral)
+    medium = sensor_medium(film.sensor, n)
+    ctx = delta_context()
+    emitted = dr.zeros(mi.Spectrum, n)
+    active = dr.full(mi.Bool, True, n)
+    vp_si = dr.zeros(mi.SurfaceInteraction3f, n)
+    vp_mei = dr.zeros(mi.MediumInteraction3f, n)
+    vp_medium = dr.zeros(mi.MediumPtr, n)
+    vp_beta = dr.zeros(mi.Spectrum, n)
+    vp_depth = dr.zeros(mi.UInt32, n)
+    found = dr.zeros(mi.Bool, n)
+    volume = dr.zeros(mi.Bool, n)
+    for bounce in range(max_specular_depth + 1):
+        segments = bounce + 1
+        if max_depth != -1 and segments > max_depth:
+            break
+        seg = dr.opaque(mi.UInt32, segments)
+        ev = walk_to_event(scene, ray, medium, rng.pcg, channel, active, media, null)
+        beta = dr.select(active, beta * ev.weight, beta)
+        si = ev.si
+        # ---------------------- A real collision: a volume visible point ----------------------
+        vol = active & ev.scattered
+        vp_mei = dr.select(vol, ev.mei, vp_mei)
+        vp_beta = dr.select(vol, beta, vp_beta)   # (σ_s: in the photons, or in direct_media)
+        vp_depth = dr.select(vol, seg, vp_depth)
+        vp_medium = dr.select(vol, ev.medium, vp_medium)
+        volume |= vol
+        found |= vol
+        active &= ~ev.scattered
+        # ---------------------- Emission seen through the delta chain ----------------------
+        if bounce > 0 or not hide_emitters:
+            emitted += dr.select(active, beta * si.emitter(scene).eval(si, active), 0.0)
+        active &= si.is_valid()
+        bsdf = si.bsdf(ray)
+        flags = bsdf.flags()
+        smooth = active & mi.has_flag(flags, mi.BSDFFlags.Smooth)
+        delta = active & has_delta_scatter(flags)
+        both = smooth & delta
+        stop = smooth & (~delta | (rng.next_1d() < 0.5))
+        w_both = dr.select(both, 2.0, 1.0)
+        # ---------------------- A surface visible point ----------------------
+        vp_si = dr.select(stop, si, vp_si)
+        vp_beta = dr.select(stop, beta * w_both, vp_beta)
+        vp_depth = dr.select(stop, seg, vp_depth)
+        vp_medium = dr.select(stop, ev.medium, vp_medium)
+        found |= stop
+        # ---------------------- Continue through the delta lobe ----------------------
+        go = delta & ~stop
+        bs, w = sample_lobes(bsdf, ctx, si, rng.next_1d(), rng.next_2d(), go, null)
+        beta = beta * w * w_both
+        active = go & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
+        wo = si.to_world(bs.wo)
+        ray = spawn_ray(si, wo)
+        medium = dr.select(active, after_surface(si, wo, ev.medium), medium)
+        dr.eval(emitted, beta, active, ray, medium, vp_si, vp_mei, vp_medium, vp_beta, vp_depth,
+                found, volume, rng.pcg)
+        if bounce == max_specular_depth or not dr.any(active):
+            break
+    return VisiblePoints(vp_si, vp_beta, found, vp_depth, emitted, volume=volume, mei=vp_mei,
+                         medium=vp_medium, channel=channel)
+
+
+def _interaction(vp) -> mi.Interaction3f:
+    """The visible point as a plain interaction (surface or medium, per lane)."""
+    it = dr.zeros(mi.Interaction3f, dr.width(vp.found))
+    it.p = dr.select(vp.volume, vp.mei.p, vp.si.p)
+    it.n = dr.select(vp.volume, mi.Normal3f(0.0), vp.si.n)
+    it.t = dr.select(vp.volume, vp.mei.t, vp.si.t)
+    it.time = vp.si.time
+    return it
+
+
+def direct_media(scene, vp, seed: int, max_depth: int, null: bool, media) -> mi.Spectrum:
+    """β · (direct light) at surface and volume visible points through media: one emitter
+    sample (with transmittance) and one BSDF or phase sample, power heuristic."""
+    n = dr.width(vp.found)
+    active = mi.Bool(vp.found)
+    if max_depth != -1:
+        active &= vp.depth + 1 <= dr.opaque(mi.UInt32, max_depth)
+    surf = active & ~vp.volume
+    vol = active & vp.volume
+    si, mei = vp.si, vp.mei
+    bsdf = si.bsdf()
+    phase = mei.medium.phase_function()
+    ctx, pctx = smooth_context(), phase_context()
+    rng = RNG(n, seed)
+    it = _interaction(vp)
+    # ---------------------- Emitter sampling ----------------------
+    ds, em_w = sample_emitter_medium(scene, it, si, surf, vp.medium, rng.next_2d(), rng.pcg,
+                                     vp.channel, active, media, null)
+    ok = active & (ds.pdf > 0)
+    f_s, pdf_s = bsdf.eval_pdf(ctx, si, si.to_local(ds.d), ok & surf)
+    f_v, pdf_v = phase.eval_pdf(pctx, mei, ds.d, ok & vol)
+    f = dr.select(vol, mi.Spectrum(f_v), f_s)
+    pdf_b = dr.select(vol, pdf_v, pdf_s)
+    mis = dr.select(ds.delta, 1.0, mis_power(1, ds.pdf, 1, pdf_b))
+    L = dr.select(ok, f * em_w * mis, 0.0)
+    # ---------------------- BSDF or phase-function sampling ----------------------
+    bs, w_s = sample_lobes(bsdf, ctx, si, rng.next_1d(), rng.next_2d(), surf, null)
+    wo_s = si.to_world(bs.wo)
+    wo_v, w_v, pdf_pv = phase.sample(pctx, mei, rng.next_1d(), rng.next_2d(), vol)
+    wo = dr.select(vol, wo_v, wo_s)
+    w = dr.select(vol, mi.Spectrum(w_v), w_s)
+    pdf_dir = dr.select(vol, pdf_pv, bs.pdf)
+    ok = active & (pdf_dir > 0) & (dr.max(w, axis=0) > 0)
+    ray = mi.Ray3f(spawn_ray(si, wo))
+    ray_v = spawn_from_medium(mei, wo)
+    ray = dr.select(vol, ray_v, ray)
+    medium = dr.select(vol, vp.medium, after_surface(si, wo, vp.medium))
+    ev = walk_to_event(scene, ray, medium, rng.pcg, vp.channel, ok, media, null)
+    reach = ok & ~ev.scattered
+    y = ev.si
+    ds_y = mi.DirectionSample3f(scene, y, it)
+    pdf_e = scene.pdf_emitter_direction(it, ds_y, reach)
+    Le = y.emitter(scene).eval(y, reach)
+    L += dr.select(reach, w * ev.weight * Le * mis_power(1, pdf_dir, 1, pdf_e), 0.0)
+    # At a medium point the scattering coefficient (the volume points' β leaves it out).
+    L = vp.beta * dr.select(vp.volume, mi.Spectrum(mei.sigma_s), 1.0) * L
+    return dr.select(dr.all(dr.isfinite(L), axis=0), L, 0.0)
+
+
+def gather_volume(photons, grid, vp, radius, max_depth: int):
+    """(Φ_v, M_v) at the volume visible points: β Σ f_p(ω, ω_p) Φ_p over the volume photons
+    within ``radius`` (per pixel or one opaque value), M_v their number; depth as for
+    surfaces (d_c + d ≤ max_depth)."""
+    n = dr.width(vp.found)
+    if grid is None or grid.n_points == 0:
+        return dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
+    mei = vp.mei
+    q = vp.found & vp.volume
+    phase = mei.medium.phase_function()
+    pctx = phase_context()
+    limit = None if max_depth == -1 else dr.opaque(mi.UInt32, max_depth) - vp.depth
+
+    def contribution(j, d2, mask):
+        ok = mask
+        if limit is not None:
+            ok &= photons.gather_depth(j, mask) <= limit
+        wi = photons.gather_wi(j, ok)
+        f, _ = phase.eval_pdf(pctx, mei, wi, ok)
+        value = dr.select(ok, mi.Spectrum(f) * photons.gather_flux(j, ok), 0.0)
+        return value, dr.select(ok, 1.0, 0.0)
+
+    (phi, M), _ = grid.range_query(mei.p, radius, contribution,
+                                   (mi.Spectrum(0.0), mi.Float(0.0)), q)
+    return vp.beta * phi, M

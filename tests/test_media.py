@@ -1,0 +1,348 @@
+"""Participating media (issue 13): the transport layer (tracing/media.py), volume photons
+(tracing/photons.py) and sppm/ppm with volume visible points (integrators/sppm_media.py).
+
+Analytic checks first (energy of the volume photons in an infinite medium, transmittance,
+free-flight survival), then the integrators against Mitsuba's ``volpath`` with tolerances
+from the measured spread over seeds, error falling with iterations, a furnace, and stiff
+media (no NaN). The analytic single-scattering check is in test_media_analytic.py.
+"""
+from __future__ import annotations
+
+import math
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+from scipy import stats
+
+import pmint  # noqa: F401
+from pmint.tracing import media as M
+from pmint.tracing.photons import trace_photons
+
+def T():
+    return mi.ScalarTransform4f()
+
+
+def _grid_medium(value, scale, size=100.0, res=4, empty_half=False):
+    g = np.full((res, res, res, 1), value, dtype=np.float32)
+    if empty_half:
+        g[:, :, : res // 2] = 0.0          # empty space in half the grid (x < centre)
+    return {"type": "heterogeneous", "id": "fog", "scale": scale, "albedo": 0.5,
+            "sigma_t": {"type": "gridvolume", "grid": mi.VolumeGrid(g),
+                        "to_world": T().translate([-size / 2] * 3).scale(size)}}
+
+
+def _infinite(medium: dict, light=None) -> mi.Scene:
+    """A point light in an unbounded medium (the sensor's too), no surfaces."""
+    ref = {"type": "ref", "id": "fog"}
+    return mi.load_dict({
+        "type": "scene", "fog": medium,
+        "sensor": {"type": "perspective", "medium": ref,
+                   "film": {"type": "hdrfilm", "width": 4, "height": 4}},
+        "light": light or {"type": "point", "position": [0, 0, 0], "intensity": 1.0, "medium": ref}})
+
+
+# ---------------------------------------------------------------------- photon tracer
+@pytest.mark.parametrize("kind", ["homogeneous", "heterogeneous"])
+def test_volume_photon_energy_in_an_infinite_medium(kind):
+    """Σ Φ_p of the volume photons = Φ a / (1 - a) (the scattered flux Φ σ_s Tr/p, a
+    geometric series of scatterings), mean depth 1 / (1 - a)."""
+    sigma, albedo = 2.0, 0.5
+    med = ({"type": "homogeneous", "id": "fog", "sigma_t": sigma, "albedo": albedo}
+           if kind == "homogeneous" else _grid_medium(1.0, sigma))
+    scene = _infinite(med)
+    n = 100_000
+    pm = trace_photons(scene, n, seed=3)
+    assert len(pm) == 0 and pm.volume is not None
+    flux = np.array(pm.volume.flux)[0]
+    depth = np.array(pm.volume.depth)
+    # Russian roulette with q = albedo keeps every record's flux at Φ a / N: the noise is
+    # in the number K of records per path, geometric with var K = a / (1 - a)².
+    expected = 4 * math.pi * albedo / (1 - albedo)
+    total = flux.sum()
+    se = flux.mean() * math.sqrt(n * albedo / (1 - albedo) ** 2)
+    assert abs(total - expected) < 4 * se, (total, expected, se)
+    assert np.allclose(flux, 4 * math.pi * albedo / n, rtol=0.02)
+    assert depth.mean() == pytest.approx(1.0 / (1.0 - albedo), rel=0.02)
+    assert np.isfinite(flux).all()
+
+
+def test_no_volume_map_without_media():
+    scene = mi.load_dict(mi.cornell_box())
+    assert not M.scene_media(scene)
+    pm = trace_photons(scene, 1000, seed=1)
+    assert pm.volume is None and len(pm) > 0
+
+
+def test_area_light_emits_into_its_shapes_exterior_medium():
+    scene = mi.load_dict({"type": "scene", "fog": {"type": "homogeneous", "id": "fog", "sigma_t": 1.0},
+                          "light": {"type": "sphere", "emitter": {"type": "area"},
+                                    "exterior": {"type": "ref", "id": "fog"}},
+                          "pt": {"type": "point", "position": [3, 0, 0]}})
+    med = M.emitter_media(scene)
+    kinds = sorted(type(m).__name__ if m is not None else "None" for m in med)
+    assert kinds == ["Medium", "None"], kinds
+
+
+# ---------------------------------------------------------------------- transmittance, free flight
+def _rays(n, d=(1.0, 0.0, 0.0)):
+    o = dr.zeros(mi.Point3f, n)
+    return o, dr.zeros(mi.Vector3f, n) + mi.Vector3f(*d)
+
+
+@pytest.mark.parametrize("kind", ["homogeneous", "heterogeneous"])
+def test_transmittance_is_exp_minus_sigma_t_d(kind):
+    sigma = 1.5
+    med = ({"type": "homogeneous", "id": "fog", "sigma_t": sigma, "albedo": 0.5}
+           if kind == "homogeneous" else _grid_medium(1.0, sigma))
+    scene = _infinite(med)
+    media = M.scene_media(scene)
+    n = 1 << 16
+    o, d = _rays(n)
+    dist = mi.Float(np.linspace(0.01, 3.0, n).astype(np.float32))
+    pcg = mi.PCG32(n)
+    medium = M.sensor_medium(scene.sensors()[0], n)
+    tr = np.array(M.transmittance(scene, o, d, dist, medium, pcg, dr.zeros(mi.UInt32, n), True,
+                                  media, False))[0]
+    exact = np.exp(-sigma * np.array(dist))
+    if kind == "homogeneous":
+        assert np.allclose(tr, exact, rtol=1e-5, atol=1e-7)
+    else:
+        # ratio tracking with a majorant equal to σ_t: exact too (σ_n = 0 stops at the
+        # first collision, tr 0 or 1 per lane) -> unbiased, compare in bins
+        b = 16
+        got, want = tr.reshape(b, -1).mean(1), exact.reshape(b, -1).mean(1)
+        se = np.sqrt(want * (1 - want) / (n // b)) + 1e-9
+        assert (np.abs(got - want) < 5 * se).all(), (got, want)
+
+
+def test_ratio_tracking_through_empty_space():
+    """A grid medium whose half along the ray is empty: Tr = exp(-σ d_filled)."""
+    sigma = 2.0
+    scene = _infinite(_grid_medium(1.0, sigma, size=4.0, res=8, empty_half=True))
+    media = M.scene_media(scene)
+    assert media.heterogeneous
+    n = 1 << 16
+    o = dr.zeros(mi.Point3f, n) + mi.Point3f(-1.9, 0.1, 0.1)
+    d = dr.zeros(mi.Vector3f, n) + mi.Vector3f(1.0, 0.0, 0.0)
+    pcg = mi.PCG32(n)
+    medium = M.sensor_medium(scene.sensors()[0], n)
+    tr = np.array(M.transmittance(scene, o, d, mi.Float(3.0), medium, pcg, dr.zeros(mi.UInt32, n),
+                                  True, media, False))[0]
+    # empty for x < 0 (trilinear ramp over one voxel: 0.25 wide from x = -0.25 to 0.25)
+    want = math.exp(-sigma * 1.1)
+    assert tr.mean() == pytest.approx(want, rel=0.03)
+
+
+def test_free_flight_survival_and_weights():
+    """P(reach the surface at distance t) = exp(-σ_t t) with weight Tr/p = 1 (gray)."""
+    sigma, t = 0.7, 1.3
+    scene = _infinite({"type": "homogeneous", "id": "fog", "sigma_t": sigma, "albedo": 0.9})
+    n = 1 << 18
+    o, d = _rays(n)
+    ray = mi.Ray3f(o, d)
+    medium = M.sensor_medium(scene.sensors()[0], n)
+    mei, scattered, w = M.free_flight(medium, ray, mi.Float(t), mi.PCG32(n), dr.zeros(mi.UInt32, n),
+                                      True, False)
+    sc, w = np.array(scattered), np.array(w)[0]
+    p = math.exp(-sigma * t)
+    assert (1 - sc.mean()) == pytest.approx(p, abs=5 * math.sqrt(p * (1 - p) / n))
+    assert np.allclose(w[~sc], 1.0, rtol=1e-5)
+    assert np.allclose(w[sc], 1.0 / sigma, rtol=1e-5)
+    ts = np.array(mei.t)[sc]
+    assert (ts < t).all() and (ts >= 0).all()
+
+
+# ---------------------------------------------------------------------- sppm / ppm vs volpath
+def fog_box(res=16, sigma=0.3, albedo=0.8, het=False, hg=None) -> dict:
+    d = mi.cornell_box()
+    fog = {"type": "homogeneous", "sigma_t": sigma, "albedo": albedo, "id": "fog"}
+    if het:
+        g = np.full((8, 8, 8, 1), 1.0, dtype=np.float32)
+        g[:, :, :4] = 0.1                          # thin in one half
+        fog = {"type": "heterogeneous", "id": "fog", "scale": 2 * sigma, "albedo": albedo,
+               "sigma_t": {"type": "gridvolume", "grid": mi.VolumeGrid(g),
+                           "to_world": T().translate([-1.0, -1.0, -1.0]).scale(2.0)}}
+    if hg is not None:
+        fog["phase"] = {"type": "hg", "g": hg}
+    d["fog"] = fog
+    d["sensor"]["medium"] = {"type": "ref", "id": "fog"}
+    d["light"]["exterior"] = {"type": "ref", "id": "fog"}
+    d["sensor"]["film"]["width"] = d["sensor"]["film"]["height"] = res
+    d["sensor"]["film"]["rfilter"] = {"type": "box"}
+    return d
+
+
+def _means(scene, props, seeds, spp=None):
+    out = []
+    for s in range(seeds):
+        integ = mi.load_dict(props)
+        img = np.array(mi.render(scene, integrator=integ, seed=s, spp=spp or 0))[..., :3]
+        assert np.isfinite(img).all()
+        out.append(img.mean())
+    return np.array(out)
+
+
+_REF = {}
+
+
+def _volpath(key, scene, depth):
+    if key not in _REF:
+        _REF[key] = _means(scene, {"type": "volpath", "max_depth": depth, "hide_emitters": True},
+                           8, spp=512)
+    return _REF[key]
+
+
+def _agree(ref, got, bias):
+    se = math.sqrt(ref.var(ddof=1) / len(ref) + got.var(ddof=1) / len(got))
+    t = stats.t.ppf(1 - 1e-4 / 2, min(len(ref), len(got)) - 1)
+    diff = abs(got.mean() - ref.mean())
+    return diff, t * se + bias * ref.mean(), f"{got.mean():.5g} vs volpath {ref.mean():.5g} " \
+        f"(rel {got.mean() / ref.mean() - 1:+.2%}, se {se / ref.mean():.2%})"
+
+
+#: Measured bias of the image mean at the settings below (global radius mode, 16
+#: iterations of 50 K photon paths at 16x16, 2026-12-15): within 1 % on the fog boxes.
+MEDIA_BIAS = 0.02
+
+
+@pytest.mark.parametrize("case", ["homogeneous", "heterogeneous", "hg"])
+def test_sppm_agrees_with_volpath_in_a_fog_box(case):
+    d = fog_box(het=case == "heterogeneous", hg=0.6 if case == "hg" else None)
+    scene = mi.load_dict(d)
+    ref = _volpath(case, scene, 6)
+    got = _means(scene, {"type": "sppm", "max_depth": 6, "photon_count": 50_000, "iterations": 16,
+                         "radius_mode": "global", "hide_emitters": True}, 4)
+    diff, tol, desc = _agree(ref, got, MEDIA_BIAS)
+    assert diff <= tol, desc
+
+
+def test_ppm_and_photon_direct_agree_with_volpath():
+    scene = mi.load_dict(fog_box())
+    ref = _volpath("homogeneous", scene, 6)
+    for props in ({"type": "ppm", "photon_count": 50_000, "iterations": 16},
+                  {"type": "sppm", "photon_count": 50_000, "iterations": 16, "direct": "photons"}):
+        got = _means(scene, {**props, "max_depth": 6, "hide_emitters": True}, 4)
+        diff, tol, desc = _agree(ref, got, MEDIA_BIAS)
+        assert diff <= tol, f"{props['type']}: {desc}"
+
+
+def test_volume_error_falls_with_iterations():
+    """Per-pixel mode, photons only (the volume estimate carries single scattering too): the
+    RMSE against volpath falls from 4 to 32 iterations (bias and variance shrink)."""
+    d = fog_box(albedo=0.95)
+    scene = mi.load_dict(d)
+    ref = np.mean([np.array(mi.render(scene, integrator=mi.load_dict(
+        {"type": "volpath", "max_depth": 6, "hide_emitters": True}), spp=1024, seed=s))
+        for s in range(4)], axis=0)
+    rmse = []
+    for n in (4, 32):
+        integ = mi.load_dict({"type": "sppm", "max_depth": 6, "photon_count": 20_000,
+                              "iterations": n, "direct": "photons", "hide_emitters": True})
+        img = np.array(mi.render(scene, integrator=integ, seed=7))
+        rmse.append(float(np.sqrt(np.mean((img - ref) ** 2))))
+        assert integ.stats["volume_photons_stored"] > 0
+    assert rmse[1] < 0.7 * rmse[0], rmse
+
+
+def test_furnace_medium_sphere_of_albedo_one():
+    """A null-bounded sphere of albedo-1 medium under a constant environment: every pixel
+    sees the environment's radiance (energy is conserved), in both radius modes."""
+    d = {"type": "scene",
+         "fog": {"type": "homogeneous", "id": "fog", "sigma_t": 2.0, "albedo": 1.0},
+         "ball": {"type": "sphere", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "fog"}},
+         "env": {"type": "constant", "radiance": 1.0},
+         "sensor": {"type": "perspective", "fov": 30,
+                    "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
+                    "film": {"type": "hdrfilm", "width": 12, "height": 12, "rfilter": {"type": "box"}}}}
+    scene = mi.load_dict(d)
+    for mode in ("per_pixel", "global"):
+        integ = mi.load_dict({"type": "sppm", "max_depth": -1, "photon_count": 100_000,
+                              "iterations": 8, "radius_mode": mode})
+        img = np.array(mi.render(scene, integrator=integ, seed=1))[..., :3]
+        assert np.isfinite(img).all()
+        assert img.mean() == pytest.approx(1.0, abs=0.03), (mode, img.mean())
+
+
+@pytest.mark.parametrize("sigma,albedo", [(1e-4, 0.8), (1e3, 0.8), (5.0, 0.0), (5.0, 1.0)])
+def test_stiff_media_stay_finite(sigma, albedo):
+    """Thin haze to nearly opaque fog, pure absorption and pure scattering: finite images;
+    thin haze renders like the box without fog, opaque fog hides the walls."""
+    scene = mi.load_dict(fog_box(res=8, sigma=sigma, albedo=albedo))
+    integ = mi.load_dict({"type": "sppm", "max_depth": 6, "photon_count": 20_000,
+                          "iterations": 4, "hide_emitters": True})
+    img = np.array(mi.render(scene, integrator=integ))[..., :3]
+    assert np.isfinite(img).all() and (img >= 0).all()
+    if sigma == 1e-4:
+        clear = np.array(mi.render(mi.load_dict({**fog_box(res=8), "fog": {
+            "type": "homogeneous", "sigma_t": 1e-9, "albedo": 0.0, "id": "fog"}}),
+            integrator=mi.load_dict({"type": "sppm", "max_depth": 6, "photon_count": 20_000,
+                                     "iterations": 4, "hide_emitters": True})))[..., :3]
+        assert img.mean() == pytest.approx(clear.mean(), rel=0.05)
+    if sigma == 1e3:
+        # walls 3.9 units away behind 1e3 extinction: only the fog right at the camera
+        assert img.mean() < 1e-3
+
+
+def test_medium_without_emitter_and_heterogeneous_empty_regions():
+    """A medium that no light reaches renders black without warnings of NaN; a grid with
+    empty regions renders finite."""
+    d = fog_box(res=8, het=True)
+    d.pop("light")
+    scene = mi.load_dict(d)
+    integ = mi.load_dict({"type": "sppm", "max_depth": 6, "photon_count": 10_000, "iterations": 2})
+    img = np.array(mi.render(scene, integrator=integ))
+    assert np.isfinite(img).all() and float(np.abs(img[..., :3]).max()) == 0.0
+
+
+def test_media_refused_by_integrators_that_ignore_them():
+    scene = mi.load_dict(fog_box(res=8))
+    for name in ("photonmapper", "vcm", "bdpt"):
+        with pytest.raises(Exception) as err:
+            mi.render(scene, integrator=mi.load_dict({"type": name}), spp=1)
+        msg = repr(err.value) + repr(err.value.__cause__)
+        assert "fog" in msg and "sppm" in msg, msg
+
+
+# ---------------------------------------------------------------------- analytic single scattering
+@pytest.mark.parametrize("direct", ["emitter", "photons"])
+def test_sppm_single_scattering_matches_quadrature(direct):
+    """A point light in a homogeneous medium seen along camera rays at max_depth 2 (camera ->
+    one medium scattering -> light), inside a black sphere (a scene size for the automatic
+    radii): the image mean against the closed-form in-scattering integral of
+    tests/media_analytic.py (with pmint's exact shadow distances: shadow_epsilon 0).
+    ``direct=emitter``: emitter sampling at the volume visible points, unbiased: t-test over
+    the seeds; ``direct=photons``: the volume photons' density estimate, biased by the
+    kernel: t-test plus the measured bias allowance MEDIA_BIAS."""
+    import media_analytic as A
+    cfg = dict(light=(1.2, 0.4, 1.2), origin=(0.0, 0.0, 0.0), target=(0.0, 0.0, 1.0),
+               up=(0.0, 1.0, 0.0), fov=60.0, res=12)
+    R = 4.0
+    exact = A.single_scatter_image(0.4, 0.5, 10.0, subpixels=8, enclosure_radius=R, **cfg)
+    scene = mi.load_dict(A.single_scatter_scene(0.4, 0.5, 10.0, enclosure_radius=R, **cfg))
+    props = {"type": "sppm", "max_depth": 2, "photon_count": 50_000, "iterations": 16,
+             "radius_mode": "global", "direct": direct}
+    got = np.array([np.array(mi.render(scene, integrator=mi.load_dict(props), seed=s))[..., :3].mean()
+                    for s in range(6)])
+    want = float(exact.mean())
+    se = got.std(ddof=1) / math.sqrt(len(got))
+    t = stats.t.ppf(1 - 1e-4 / 2, len(got) - 1)
+    bias = 0.0 if direct == "emitter" else MEDIA_BIAS
+    assert abs(got.mean() - want) <= t * se + bias * want, \
+        f"{got.mean():.5g} vs exact {want:.5g} (rel {got.mean() / want - 1:+.2%}, se {se / want:.2%})"
+
+
+def test_automatic_radius_needs_a_scene_size():
+    """No shapes (a light in an unbounded medium): the automatic radii have no scale; the
+    error names the parameters to set."""
+    import media_analytic as A
+    cfg = dict(light=(1.2, 0.4, 1.2), origin=(0.0, 0.0, 0.0), target=(0.0, 0.0, 1.0), res=4)
+    scene = mi.load_dict(A.single_scatter_scene(0.4, 0.5, 10.0, **cfg))
+    with pytest.raises(Exception) as err:
+        mi.render(scene, integrator=mi.load_dict({"type": "sppm", "iterations": 1}))
+    msg = repr(err.value) + repr(err.value.__cause__)
+    assert "initial_radius" in msg and "volume_radius" in msg, msg
+    img = mi.render(scene, integrator=mi.load_dict({"type": "sppm", "iterations": 1,
+                                                    "initial_radius": 0.1, "volume_radius": 0.1}))
+    assert np.isfinite(np.array(img)).all()
