@@ -122,6 +122,19 @@ def test_bad_names(tmp_path, capsys):
     assert rc == 2 and "'nope' is not registered" in err and "volpath" in err
 
 
+def test_refused_scene_feature_is_a_clean_error(tmp_path, capsys):
+    """An integrator that does not handle a scene feature (media in photonmapper, vcm):
+    exit status 2 and its refusal on stderr, naming the medium and what to use instead;
+    sppm renders the scene."""
+    for name in ("photonmapper", "vcm"):
+        rc, _, err = _main(capsys, "render", "fog-cornell-box", "--res", "8", "--integrator", name,
+                           "-o", tmp_path / f"{name}.exr")
+        assert rc == 2 and "medium 'fog'" in err and "sppm" in err and "Traceback" not in err, err
+    rc, _, err = _main(capsys, "render", "fog-cornell-box", "--res", "8", "--param",
+                       "photon_count=5000", "--param", "iterations=1", "-o", tmp_path / "s.exr")
+    assert rc == 0 and (tmp_path / "s.exr").exists(), err
+
+
 # ---------------------------------------------------------------------------- reference
 
 def test_reference_of_a_user_scene(user_scene, tmp_path, capsys):

@@ -535,7 +535,24 @@ def main(argv=None) -> int:
         if isinstance(e, LLVMError):
             print(str(e), file=sys.stderr)
             return 3
+        refusal = _refusal(e)
+        if refusal is not None:   # a scene feature the integrator does not handle
+            print(f"pmint: {refusal}", file=sys.stderr)
+            return 2
         raise
+
+
+def _refusal(exc):
+    """The UnsupportedScene in ``exc``'s chain (``mi.render`` re-raises an integrator's
+    exception as the cause of a RuntimeError of its custom operation), or None."""
+    from .support import UnsupportedScene
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, UnsupportedScene):
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
 
 
 if __name__ == "__main__":
