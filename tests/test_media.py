@@ -175,6 +175,7 @@ def fog_box(res=16, sigma=0.3, albedo=0.8, het=False, hg=None) -> dict:
 
 
 def _means(scene, props, seeds, spp=None):
+    """Image means of ``seeds`` independent renders."""
     out = []
     for s in range(seeds):
         integ = mi.load_dict(props)
@@ -184,46 +185,78 @@ def _means(scene, props, seeds, spp=None):
     return np.array(out)
 
 
+def _iteration_means(scene, props, seeds=2):
+    """Global radius mode: the image mean of every iteration (independent given its index:
+    x_i = i m_i - (i - 1) m_(i-1) from the running means m_i), over ``seeds`` renders. Their
+    spread also holds the change of the expectation with the radius: conservative."""
+    out = []
+    for s in range(seeds):
+        integ = mi.load_dict({**props, "radius_mode": "global"})
+        m = []
+        integ.callback = lambda i, snap, st: m.append(float(np.array(snap())[..., :3].mean()))
+        mi.render(scene, integrator=integ, seed=s)
+        m = np.array(m)
+        k = np.arange(1, len(m) + 1)
+        out.extend(k * m - np.concatenate([[0.0], (k * m)[:-1]]))
+    return np.array(out)
+
+
 _REF = {}
 
 
 def _volpath(key, scene, depth):
     if key not in _REF:
         _REF[key] = _means(scene, {"type": "volpath", "max_depth": depth, "hide_emitters": True},
-                           8, spp=512)
+                           16, spp=512)
     return _REF[key]
 
 
+#: Per comparison (a t-test on means with the Welch-Satterthwaite degrees of freedom).
+MEDIA_ALPHA = 1e-3
+
+
 def _agree(ref, got, bias):
-    se = math.sqrt(ref.var(ddof=1) / len(ref) + got.var(ddof=1) / len(got))
-    t = stats.t.ppf(1 - 1e-4 / 2, min(len(ref), len(got)) - 1)
+    """(difference, tolerance, description): t(1 - α/2, ν) · se + bias · |ref|."""
+    v_r, v_g = ref.var(ddof=1) / len(ref), got.var(ddof=1) / len(got)
+    se = math.sqrt(v_r + v_g)
+    dof = (v_r + v_g) ** 2 / (v_r ** 2 / (len(ref) - 1) + v_g ** 2 / (len(got) - 1))
+    t = stats.t.ppf(1 - MEDIA_ALPHA / 2, dof)
     diff = abs(got.mean() - ref.mean())
-    return diff, t * se + bias * ref.mean(), f"{got.mean():.5g} vs volpath {ref.mean():.5g} " \
-        f"(rel {got.mean() / ref.mean() - 1:+.2%}, se {se / ref.mean():.2%})"
+    return diff, t * se + bias * abs(ref.mean()), f"{got.mean():.5g} vs {ref.mean():.5g} " \
+        f"(rel {got.mean() / ref.mean() - 1:+.2%}, se {se / ref.mean():.2%}, t {t:.2f})"
 
 
-#: Measured bias of the image mean at the settings below (global radius mode, 16
-#: iterations of 50 K photon paths at 16x16, 2026-12-15): within 1 % on the fog boxes.
-MEDIA_BIAS = 0.02
+#: Relative bias of the image mean at settings like those below (16 iterations of 50 K photon
+#: paths at 16x16), measured over 16 seeds on 2026-12-15 against volpath (16 x 2048 spp):
+#: homogeneous fog box -1.9 % (se 1.0 %) in the global mode, -1.9 % (0.7 %) with
+#: direct=photons, ppm -2.6 % (2.8 %); heterogeneous +0.2 % (1.1 %). Photon density in a
+#: ball that reaches through a wall is underestimated there (the ball's volume outside the
+#: medium holds no photons): a bias that shrinks with the radius.
+MEDIA_BIAS = 0.03
 
 
 @pytest.mark.parametrize("case", ["homogeneous", "heterogeneous", "hg"])
 def test_sppm_agrees_with_volpath_in_a_fog_box(case):
-    d = fog_box(het=case == "heterogeneous", hg=0.6 if case == "hg" else None)
+    d = fog_box(res=24, het=case == "heterogeneous", hg=0.6 if case == "hg" else None)
     scene = mi.load_dict(d)
-    ref = _volpath(case, scene, 6)
-    got = _means(scene, {"type": "sppm", "max_depth": 6, "photon_count": 50_000, "iterations": 16,
-                         "radius_mode": "global", "hide_emitters": True}, 4)
+    ref = _volpath(case + "24", scene, 6)
+    # 3 x 40 independent iterations: the image mean's standard error ~1.5 %
+    got = _iteration_means(scene, {"type": "sppm", "max_depth": 6, "photon_count": 30_000,
+                                   "iterations": 40, "hide_emitters": True}, seeds=3)
     diff, tol, desc = _agree(ref, got, MEDIA_BIAS)
     assert diff <= tol, desc
 
 
 def test_ppm_and_photon_direct_agree_with_volpath():
+    """Per-pixel statistics (ppm; sppm with direct=photons, where the volume photons carry
+    single scattering too): 10 independent renders each (standard error of the image mean
+    ~2-3 %, so this catches errors of ~15 % and more: the global-mode test above is the
+    sharp one)."""
     scene = mi.load_dict(fog_box())
     ref = _volpath("homogeneous", scene, 6)
-    for props in ({"type": "ppm", "photon_count": 50_000, "iterations": 16},
-                  {"type": "sppm", "photon_count": 50_000, "iterations": 16, "direct": "photons"}):
-        got = _means(scene, {**props, "max_depth": 6, "hide_emitters": True}, 4)
+    for props in ({"type": "ppm", "photon_count": 30_000, "iterations": 16},
+                  {"type": "sppm", "photon_count": 30_000, "iterations": 16, "direct": "photons"}):
+        got = _means(scene, {**props, "max_depth": 6, "hide_emitters": True}, 10)
         diff, tol, desc = _agree(ref, got, MEDIA_BIAS)
         assert diff <= tol, f"{props['type']}: {desc}"
 
@@ -322,12 +355,11 @@ def test_sppm_single_scattering_matches_quadrature(direct):
     exact = A.single_scatter_image(0.4, 0.5, 10.0, subpixels=8, enclosure_radius=R, **cfg)
     scene = mi.load_dict(A.single_scatter_scene(0.4, 0.5, 10.0, enclosure_radius=R, **cfg))
     props = {"type": "sppm", "max_depth": 2, "photon_count": 50_000, "iterations": 16,
-             "radius_mode": "global", "direct": direct}
-    got = np.array([np.array(mi.render(scene, integrator=mi.load_dict(props), seed=s))[..., :3].mean()
-                    for s in range(6)])
+             "direct": direct}
+    got = _iteration_means(scene, props)
     want = float(exact.mean())
     se = got.std(ddof=1) / math.sqrt(len(got))
-    t = stats.t.ppf(1 - 1e-4 / 2, len(got) - 1)
+    t = stats.t.ppf(1 - MEDIA_ALPHA / 2, len(got) - 1)
     bias = 0.0 if direct == "emitter" else MEDIA_BIAS
     assert abs(got.mean() - want) <= t * se + bias * want, \
         f"{got.mean():.5g} vs exact {want:.5g} (rel {got.mean() / want - 1:+.2%}, se {se / want:.2%})"
