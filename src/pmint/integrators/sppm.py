@@ -425,9 +425,6 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
         r0 = self.initial_radius or auto_radius(scene, self.photon_count)
         self._lobes = scene_lobes(scene)
         self._media = media = scene_media(scene)
-        rv0 = (self.volume_radius or auto_volume_radius(scene, self.photon_count,
-                                                         AUTO_RADIUS_MAX * feat.radius)) \
-            if media else 0.0
         # A photon needs at least one segment from its visible point to the camera.
         photon_depth = -1 if self.max_depth == -1 else self.max_depth - 1
         trace = photon_depth != 0 and feat.n_emitters > 0 and (feat.has_smooth or bool(media))
@@ -440,6 +437,12 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
             log.warning("%s: the scene has no emitter with positive power; no photons traced",
                         self.NAME)
             trace = False
+        rv0 = 0.0
+        if media:
+            rv0 = self.volume_radius or auto_volume_radius(
+                scene, self.photon_count, AUTO_RADIUS_MAX * feat.radius, photon_depth,
+                self.rr_depth, powers, self._lobes.null, media) if trace else \
+                (self.volume_radius or AUTO_RADIUS_MAX * feat.radius)
         self.state = state = PixelState.new(n_px, r0) if per_pixel else None
         #: Per-pixel mode in media: the volume kernel's statistics (sppm_media.py).
         self.state_volume = state_v = PixelState.new(n_px, rv0, 3) if per_pixel and media \
@@ -708,10 +711,11 @@ _DOC_PARAMS = r"""
      * - volume_radius
        - |float|
        - Scenes with participating media: initial radius of the volume kernel (a ball
-         around visible points in a medium, sppm_media.py); 0 chooses
-         r = (16 V / ((4/3) π photon_count))^(1/3) with V the scene's bounding-box volume,
-         at most 0.05 x the bounding-sphere radius. It shrinks as r_i³ ∝ i^(α-1) (Knaus &
-         Zwicker 2011, d = 3) in both radius modes. (Default: 0)
+         around visible points in a medium, sppm_media.py); 0 chooses it from a pilot
+         photon pass (fixed seed): the radius that holds ~16 of one iteration's volume
+         photons around a typical one, at most 0.05 x the bounding-sphere radius. It
+         shrinks as r_i³ ∝ i^(α-1) (Knaus & Zwicker 2011, d = 3) in both radius modes.
+         (Default: 0)
 
     Participating media (``homogeneous``, ``heterogeneous``; any phase function; media
     bounded by ``null`` or dielectric surfaces; the sensor inside a medium) are rendered

@@ -43,20 +43,54 @@ from ..tracing.rays import spawn_ray
 from ..tracing.transport import has_delta_scatter, sample_lobes
 from .common import RNG, mis_power, seed_hash
 
-#: Automatic initial radius of the volume kernel: a ball holding this many photon paths'
-#: collisions per iteration where they fill the scene's bounding box evenly.
-AUTO_VOLUME_PATHS = 16.0
+#: Automatic initial radius of the volume kernel: a ball that holds this many of one
+#: iteration's volume photons around a typical volume photon (median over the pilot's).
+AUTO_VOLUME_PHOTONS = 16
+#: Photon paths of the pilot pass that sizes it (fixed seed: the radius depends on the
+#: scene and the parameters only, so independent global-mode runs agree on it).
+PILOT_PATHS = 1 << 16
+PILOT_SEED = 0x3D1F
+PILOT_QUERIES = 4096
 
 
-def auto_volume_radius(scene: mi.Scene, photon_count: int, cap: float) -> float:
-    """r_0 = (K V / ((4/3) π N))^(1/3) with V the scene's bounding-box volume, N the photon
-    paths of one iteration, K = AUTO_VOLUME_PATHS, at most ``cap`` (the surface radius cap):
-    a conservative start (photons crowd where the medium and the light are) that depends on
-    the scene and the parameters only."""
+def auto_volume_radius(scene: mi.Scene, photon_count: int, cap: float, max_depth: int = -1,
+                       rr_depth: int = 1, powers=None, null=None, media=None) -> float:
+    """The initial radius of the volume kernel when ``volume_radius`` is 0.
+
+    A pilot pass of min(N, PILOT_PATHS) photon paths (fixed seed) and the median, over up
+    to PILOT_QUERIES of its volume photons, of the distance r_p to their
+    K = AUTO_VOLUME_PHOTONS-th nearest neighbour; the density of a pass of N paths is
+    N / n_pilot times the pilot's, so r_0 = median r_p · (n_pilot / N)^(1/3). The ball then
+    holds about K photons where the volume photons are typical: small in a dense medium,
+    whose camera collisions lie within a mean free path of its boundary, where a ball
+    reaching outside the medium finds fewer photons (a bias the radius controls: measured
+    -5 to -8 % on the milky cube of scenes/glass-of-liquid.xml with the bounding-box rule
+    used before, (16 V / ((4/3) π N))^(1/3)). That rule is the fallback when the pilot
+    stores fewer than 4 K volume photons; at most ``cap`` either way.
+    """
+    from ..tracing.photons import trace_photons
     bb = scene.bbox()
     ext = [max(float(bb.max[i] - bb.min[i]), 1e-6) for i in range(3)]
     v = ext[0] * ext[1] * ext[2]
-    return min(cap, (AUTO_VOLUME_PATHS * v / (4.0 / 3.0 * math.pi * photon_count)) ** (1.0 / 3.0))
+    fallback = min(cap, (AUTO_VOLUME_PHOTONS * v / (4.0 / 3.0 * math.pi * photon_count))
+                   ** (1.0 / 3.0))
+    n = min(int(photon_count), PILOT_PATHS)
+    pm = trace_photons(scene, n, seed=PILOT_SEED, max_depth=max_depth, rr_depth=rr_depth,
+                       powers=powers, name="photon_count", null=null, media=media)
+    pv = pm.volume
+    k = AUTO_VOLUME_PHOTONS
+    if pv is None or len(pv) < 4 * k:
+        return fallback
+    from ..search.grid import HashGrid
+    grid = HashGrid(pv.position, fallback, active=None)
+    step = max(1, len(pv) // PILOT_QUERIES)
+    q = dr.gather(mi.Point3f, pv.position, dr.arange(mi.UInt32, 0, len(pv), step))
+    r_k, count = grid.knn(q, k + 1, 8.0 * fallback)   # k + 1: the query is a photon itself
+    import numpy as np
+    r = np.array(r_k)[np.array(count) >= k + 1]
+    if len(r) == 0:
+        return fallback
+    return float(min(cap, np.median(r) * (n / float(photon_count)) ** (1.0 / 3.0)))
 
 
 def trace_visible_points_media(scene, film, seed: int, pass_index: int, max_depth: int,
