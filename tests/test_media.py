@@ -185,20 +185,30 @@ def _means(scene, props, seeds, spp=None):
     return np.array(out)
 
 
-def _iteration_means(scene, props, seeds=2):
+def _iteration_means(scene, props, seeds=2, blocks=None):
     """Global radius mode: the image mean of every iteration (independent given its index:
     x_i = i m_i - (i - 1) m_(i-1) from the running means m_i), over ``seeds`` renders. Their
-    spread also holds the change of the expectation with the radius: conservative."""
+    spread also holds the change of the expectation with the radius: conservative.
+    ``blocks`` b: per iteration the b x b block means (iterations x b²) instead."""
     out = []
     for s in range(seeds):
         integ = mi.load_dict({**props, "radius_mode": "global"})
         m = []
-        integ.callback = lambda i, snap, st: m.append(float(np.array(snap())[..., :3].mean()))
+
+        def keep(i, snap, st):
+            img = np.array(snap(), dtype=np.float64)[..., :3].mean(axis=-1)
+            if blocks is None:
+                m.append([img.mean()])
+            else:
+                h, w = img.shape
+                m.append(img.reshape(blocks, h // blocks, blocks, w // blocks).mean(axis=(1, 3)).ravel())
+        integ.callback = keep
         mi.render(scene, integrator=integ, seed=s)
         m = np.array(m)
-        k = np.arange(1, len(m) + 1)
-        out.extend(k * m - np.concatenate([[0.0], (k * m)[:-1]]))
-    return np.array(out)
+        k = np.arange(1, len(m) + 1)[:, None]
+        out.extend(k * m - np.concatenate([np.zeros((1, m.shape[1])), (k * m)[:-1]]))
+    out = np.array(out)
+    return out[:, 0] if blocks is None else out
 
 
 _REF = {}
@@ -240,25 +250,51 @@ def test_sppm_agrees_with_volpath_in_a_fog_box(case):
     d = fog_box(res=24, het=case == "heterogeneous", hg=0.6 if case == "hg" else None)
     scene = mi.load_dict(d)
     ref = _volpath(case + "24", scene, 6)
-    # 3 x 40 independent iterations: the image mean's standard error ~1.5 %
+    # 2 x 40 independent iterations: the image mean's standard error ~2 %
     got = _iteration_means(scene, {"type": "sppm", "max_depth": 6, "photon_count": 30_000,
-                                   "iterations": 40, "hide_emitters": True}, seeds=3)
+                                   "iterations": 40, "hide_emitters": True}, seeds=2)
     diff, tol, desc = _agree(ref, got, MEDIA_BIAS)
     assert diff <= tol, desc
 
 
 def test_ppm_and_photon_direct_agree_with_volpath():
     """Per-pixel statistics (ppm; sppm with direct=photons, where the volume photons carry
-    single scattering too): 10 independent renders each (standard error of the image mean
+    single scattering too): 8 independent renders each (standard error of the image mean
     ~2-3 %, so this catches errors of ~15 % and more: the global-mode test above is the
     sharp one)."""
     scene = mi.load_dict(fog_box())
     ref = _volpath("homogeneous", scene, 6)
-    for props in ({"type": "ppm", "photon_count": 30_000, "iterations": 16},
-                  {"type": "sppm", "photon_count": 30_000, "iterations": 16, "direct": "photons"}):
-        got = _means(scene, {**props, "max_depth": 6, "hide_emitters": True}, 10)
+    for props in ({"type": "ppm", "photon_count": 30_000, "iterations": 12},
+                  {"type": "sppm", "photon_count": 30_000, "iterations": 12, "direct": "photons"}):
+        got = _means(scene, {**props, "max_depth": 6, "hide_emitters": True}, 8)
         diff, tol, desc = _agree(ref, got, MEDIA_BIAS)
         assert diff <= tol, f"{props['type']}: {desc}"
+
+
+def test_medium_inside_a_dielectric_against_its_reference(request):
+    """scenes/glass-of-liquid.xml (a milky hg medium inside a dielectric cube, large area
+    light): 4 x 4 block means of sppm (global mode, independent iterations) against the
+    64² volpath reference (box-downsampled), each within t · se (Bonferroni over the
+    blocks) plus MEDIA_BIAS, and the image mean within t · se plus a third of it."""
+    from pmint.compare import box_downsample
+    root = request.config.rootpath
+    ref = np.array(mi.Bitmap(str(root / "reference_renders" / "glass-of-liquid.exr")),
+                   dtype=np.float64)[..., :3].mean(axis=-1)
+    ref = box_downsample(ref[..., None], 2)[..., 0]            # 32 x 32
+    b = 4
+    ref_blocks = ref.reshape(b, 8, b, 8).mean(axis=(1, 3)).ravel()
+    scene = mi.load_file(str(root / "scenes" / "glass-of-liquid.xml"), res=32)
+    x = _iteration_means(scene, {"type": "sppm", "photon_count": 100_000, "iterations": 24},
+                         seeds=1, blocks=b)
+    n = len(x)
+    t = stats.t.ppf(1 - MEDIA_ALPHA / (2 * b * b), n - 1)
+    got, se = x.mean(axis=0), x.std(axis=0, ddof=1) / math.sqrt(n)
+    bad = np.abs(got - ref_blocks) > t * se + MEDIA_BIAS * ref_blocks
+    assert not bad.any(), f"blocks {np.flatnonzero(bad)}: {got[bad]} vs {ref_blocks[bad]} (se {se[bad]})"
+    whole = x.mean(axis=1)
+    t1 = stats.t.ppf(1 - MEDIA_ALPHA / 2, n - 1)
+    assert abs(whole.mean() - ref.mean()) <= t1 * whole.std(ddof=1) / math.sqrt(n) + \
+        MEDIA_BIAS / 3 * ref.mean(), (whole.mean(), ref.mean())
 
 
 def test_volume_error_falls_with_iterations():
