@@ -239,9 +239,11 @@ def _agree(ref, got, bias):
 #: Relative bias of the image mean at settings like those below (16 iterations of 50 K photon
 #: paths at 16x16), measured over 16 seeds on 2026-12-15 against volpath (16 x 2048 spp):
 #: homogeneous fog box -1.9 % (se 1.0 %) in the global mode, -1.9 % (0.7 %) with
-#: direct=photons, ppm -2.6 % (2.8 %); heterogeneous +0.2 % (1.1 %). Photon density in a
-#: ball that reaches through a wall is underestimated there (the ball's volume outside the
-#: medium holds no photons): a bias that shrinks with the radius.
+#: direct=photons, ppm -2.6 % (2.8 %); heterogeneous +0.2 % (1.1 %), hg -1.9 % (1.1 %).
+#: Photon density in a ball that reaches through a wall is underestimated there (the ball's
+#: volume outside the medium holds no photons): a bias that shrinks with the radius. The
+#: single-scattering case below: direct=emitter +0.15 % (0.55 %), direct=photons -0.2 %
+#: (0.8 %; +2.4 % with the bounding-box radius used before the pilot pass).
 MEDIA_BIAS = 0.03
 
 
