@@ -60,12 +60,11 @@ from ..tracing import photons as _photons
 from ..tracing.emission import emitter_powers
 from ..tracing.photons import PhotonMap, trace_photons
 from ..tracing.rays import sample_emitter_visible, spawn_ray
-from ..tracing.media import scene_media
+from ..tracing.media import after_surface, sample_channel, scene_media, sensor_medium, walk_to_event
 from ..tracing.transport import (has_delta_scatter, intersect, sample_lobes,
                                  scene_lobes)
 from .common import RNG, Film, begin_render, iteration_count, mis_power, plain_seed, seed_hash
-from .sppm_media import (auto_volume_radius, direct_media, gather_volume,
-                         trace_visible_points_media)
+from .sppm_media import auto_volume_radius, direct_media, gather_volume
 
 log = logging.getLogger("pmint")
 
@@ -152,14 +151,14 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
 
     A vertex with both lobes (e.g. ``plastic``) becomes the visible point or is passed
     through its delta lobe with probability 1/2 each (weight 2): SPPM keeps one visible
-    point per pixel and iteration. ``media`` (a present SceneMedia): the walk through media
-    of sppm_media.py, with volume visible points.
+    point per pixel and iteration. ``media`` (static; a present SceneMedia, see
+    sppm_media.py): the rays start in the sensor's medium and sample a free flight on every
+    segment (tracing/media.py); a real collision makes a volume visible point
+    (``vp.volume``), with the flight's weight Tr/p in β. Without media the kernels are
+    those of a scene that never had any.
     """
     if null is None:   # static: null components are stepped over, not vertices
         null = scene_lobes(scene).null
-    if media:
-        return trace_visible_points_media(scene, film, seed, pass_index, max_depth,
-                                          max_specular_depth, hide_emitters, spp, null, media)
     _, ray, beta, _ = film.camera_rays(seed, pass_index, spp)
     n = film.n_pixels * spp
     rng = RNG(n, seed_hash(seed, pass_index, 0x5A))
@@ -170,13 +169,34 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
     vp_beta = dr.zeros(mi.Spectrum, n)
     vp_depth = dr.zeros(mi.UInt32, n)
     found = dr.zeros(mi.Bool, n)
+    extra = {}   # media: the volume points' fields of VisiblePoints
+    if media:
+        channel = sample_channel(rng.next_1d(), media.spectral)
+        medium = sensor_medium(film.sensor, n)
+        vp_mei = dr.zeros(mi.MediumInteraction3f, n)
+        vp_medium = dr.zeros(mi.MediumPtr, n)
+        volume = dr.zeros(mi.Bool, n)
     for bounce in range(max_specular_depth + 1):
         segments = bounce + 1
         if max_depth != -1 and segments > max_depth:
             break
         # Opaque: every bounce after the first runs the same kernel, however deep a pass goes.
         seg = dr.opaque(mi.UInt32, segments)
-        si, beta = intersect(scene, ray, rng, active, null, beta)
+        if media:
+            ev = walk_to_event(scene, ray, medium, rng.pcg, channel, active, media, null)
+            beta = dr.select(active, beta * ev.weight, beta)
+            si = ev.si
+            # ------------------- A real collision: a volume visible point -------------------
+            vol = active & ev.scattered
+            vp_mei = dr.select(vol, ev.mei, vp_mei)
+            vp_beta = dr.select(vol, beta, vp_beta)   # (σ_s: in the photons / in direct_media)
+            vp_depth = dr.select(vol, seg, vp_depth)
+            vp_medium = dr.select(vol, ev.medium, vp_medium)
+            volume |= vol
+            found |= vol
+            active &= ~ev.scattered
+        else:
+            si, beta = intersect(scene, ray, rng, active, null, beta)
         # ---------------------- Emission seen through the delta chain ----------------------
         if bounce > 0 or not hide_emitters:
             emitted += dr.select(active, beta * si.emitter(scene).eval(si, active), 0.0)
@@ -184,7 +204,7 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
         bsdf = si.bsdf(ray)
         flags = bsdf.flags()
         smooth = active & mi.has_flag(flags, mi.BSDFFlags.Smooth)
-        delta = active & (has_delta_scatter(flags) if null else
+        delta = active & (has_delta_scatter(flags) if null or media else
                           mi.has_flag(flags, mi.BSDFFlags.Delta))
         both = smooth & delta
         stop = smooth & (~delta | (rng.next_1d() < 0.5))
@@ -194,16 +214,24 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
         vp_beta = dr.select(stop, beta * w_both, vp_beta)
         vp_depth = dr.select(stop, seg, vp_depth)
         found |= stop
+        if media:
+            vp_medium = dr.select(stop, ev.medium, vp_medium)
         # ---------------------- Continue through the delta lobe ----------------------
         go = delta & ~stop
         bs, w = sample_lobes(bsdf, ctx, si, rng.next_1d(), rng.next_2d(), go, null)
         beta = beta * w * w_both
         active = go & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
-        ray = spawn_ray(si, si.to_world(bs.wo))
+        wo = si.to_world(bs.wo)
+        ray = spawn_ray(si, wo)
+        if media:   # leaving a medium boundary: the medium of the side the ray goes to
+            medium = dr.select(active, after_surface(si, wo, ev.medium), medium)
+            dr.eval(medium, volume, vp_mei, vp_medium)
         dr.eval(emitted, beta, active, ray, vp_si, vp_beta, vp_depth, found, rng.pcg)
         if bounce == max_specular_depth or not dr.any(active):
             break
-    return VisiblePoints(vp_si, vp_beta, found, vp_depth, emitted)
+    if media:
+        extra = dict(volume=volume, mei=vp_mei, medium=vp_medium, channel=channel)
+    return VisiblePoints(vp_si, vp_beta, found, vp_depth, emitted, **extra)
 
 
 def direct_at(scene, vp: VisiblePoints, seed: int, max_depth: int,

@@ -1,5 +1,7 @@
 """SPPM and PPM in participating media (issue 13): volume visible points.
 
+The camera walk (``sppm.trace_visible_points``, whose media branch this module's estimator
+relies on) and the photon tracer sample free flights with tracing/media.py.
 The estimator chosen (one of the two the issue allows): camera paths sample free flights in
 media (tracing/media.py), and a path whose flight ends in a real collision before its next
 surface makes its visible point there, in the medium, as a diffuse surface would. At such a
@@ -35,13 +37,12 @@ import math
 import drjit as dr
 import mitsuba as mi
 
-from ..estimators import delta_context, smooth_context
-from ..tracing.media import (after_surface, channel_of, phase_context, sample_channel,
-                             sample_emitter_medium, sensor_medium, spawn_from_medium,
-                             walk_to_event)
+from ..estimators import smooth_context
+from ..tracing.media import (after_surface, phase_context, sample_emitter_medium,
+                             spawn_from_medium, walk_to_event)
 from ..tracing.rays import spawn_ray
-from ..tracing.transport import has_delta_scatter, sample_lobes
-from .common import RNG, mis_power, seed_hash
+from ..tracing.transport import sample_lobes
+from .common import RNG, mis_power
 
 #: Automatic initial radius of the volume kernel: a ball that holds this many of one
 #: iteration's volume photons around a typical volume photon (median over the pilot's).
@@ -91,78 +92,6 @@ def auto_volume_radius(scene: mi.Scene, photon_count: int, cap: float, max_depth
     if len(r) == 0:
         return fallback
     return float(min(cap, np.median(r) * (n / float(photon_count)) ** (1.0 / 3.0)))
-
-
-def trace_visible_points_media(scene, film, seed: int, pass_index: int, max_depth: int,
-                               max_specular_depth: int, hide_emitters: bool, spp: int,
-                               null: bool, media):
-    """:func:`pmint.integrators.sppm.trace_visible_points` for scenes with media: the camera
-    rays start in the sensor's medium, every segment samples a free flight, a real
-    collision makes a volume visible point (``vp.volume``)."""
-    from .sppm import VisiblePoints
-    _, ray, beta, _ = film.camera_rays(seed, pass_index, spp)
-    n = film.n_pixels * spp
-    rng = RNG(n, seed_hash(seed, pass_index, 0x5A))
-    channel = sample_channel(rng.next_1d(), media.spectral)
-    medium = sensor_medium(film.sensor, n)
-    ctx = delta_context()
-    emitted = dr.zeros(mi.Spectrum, n)
-    active = dr.full(mi.Bool, True, n)
-    vp_si = dr.zeros(mi.SurfaceInteraction3f, n)
-    vp_mei = dr.zeros(mi.MediumInteraction3f, n)
-    vp_medium = dr.zeros(mi.MediumPtr, n)
-    vp_beta = dr.zeros(mi.Spectrum, n)
-    vp_depth = dr.zeros(mi.UInt32, n)
-    found = dr.zeros(mi.Bool, n)
-    volume = dr.zeros(mi.Bool, n)
-    for bounce in range(max_specular_depth + 1):
-        segments = bounce + 1
-        if max_depth != -1 and segments > max_depth:
-            break
-        seg = dr.opaque(mi.UInt32, segments)
-        ev = walk_to_event(scene, ray, medium, rng.pcg, channel, active, media, null)
-        beta = dr.select(active, beta * ev.weight, beta)
-        si = ev.si
-        # ---------------------- A real collision: a volume visible point ----------------------
-        vol = active & ev.scattered
-        vp_mei = dr.select(vol, ev.mei, vp_mei)
-        vp_beta = dr.select(vol, beta, vp_beta)   # (σ_s: in the photons, or in direct_media)
-        vp_depth = dr.select(vol, seg, vp_depth)
-        vp_medium = dr.select(vol, ev.medium, vp_medium)
-        volume |= vol
-        found |= vol
-        active &= ~ev.scattered
-        # ---------------------- Emission seen through the delta chain ----------------------
-        if bounce > 0 or not hide_emitters:
-            emitted += dr.select(active, beta * si.emitter(scene).eval(si, active), 0.0)
-        active &= si.is_valid()
-        bsdf = si.bsdf(ray)
-        flags = bsdf.flags()
-        smooth = active & mi.has_flag(flags, mi.BSDFFlags.Smooth)
-        delta = active & has_delta_scatter(flags)
-        both = smooth & delta
-        stop = smooth & (~delta | (rng.next_1d() < 0.5))
-        w_both = dr.select(both, 2.0, 1.0)
-        # ---------------------- A surface visible point ----------------------
-        vp_si = dr.select(stop, si, vp_si)
-        vp_beta = dr.select(stop, beta * w_both, vp_beta)
-        vp_depth = dr.select(stop, seg, vp_depth)
-        vp_medium = dr.select(stop, ev.medium, vp_medium)
-        found |= stop
-        # ---------------------- Continue through the delta lobe ----------------------
-        go = delta & ~stop
-        bs, w = sample_lobes(bsdf, ctx, si, rng.next_1d(), rng.next_2d(), go, null)
-        beta = beta * w * w_both
-        active = go & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
-        wo = si.to_world(bs.wo)
-        ray = spawn_ray(si, wo)
-        medium = dr.select(active, after_surface(si, wo, ev.medium), medium)
-        dr.eval(emitted, beta, active, ray, medium, vp_si, vp_mei, vp_medium, vp_beta, vp_depth,
-                found, volume, rng.pcg)
-        if bounce == max_specular_depth or not dr.any(active):
-            break
-    return VisiblePoints(vp_si, vp_beta, found, vp_depth, emitted, volume=volume, mei=vp_mei,
-                         medium=vp_medium, channel=channel)
 
 
 def _interaction(vp) -> mi.Interaction3f:
