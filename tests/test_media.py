@@ -416,3 +416,24 @@ def test_automatic_radius_needs_a_scene_size():
     img = mi.render(scene, integrator=mi.load_dict({"type": "sppm", "iterations": 1,
                                                     "initial_radius": 0.1, "volume_radius": 0.1}))
     assert np.isfinite(np.array(img)).all()
+
+
+@pytest.mark.parametrize("het", [False, True], ids=["homogeneous", "heterogeneous"])
+def test_no_kernel_compiled_after_the_first_iteration(het):
+    """Media scenes too: the iterations after the first reuse its kernels (the wavefront's
+    changing size and the shrinking radii are not baked into them)."""
+    scene = mi.load_dict(fog_box(res=8, het=het))
+    integ = mi.load_dict({"type": "sppm", "photon_count": 20_000, "iterations": 3})
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        compiled = []
+
+        def cb(i, snap, st):
+            compiled.append(sum(1 for k in dr.kernel_history()
+                                if k.get("type") == dr.KernelType.JIT and not k.get("cache_hit")))
+        integ.callback = cb
+        mi.render(scene, integrator=integ, seed=5)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert compiled[1:] == [0, 0], compiled
