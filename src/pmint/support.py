@@ -39,6 +39,9 @@ MEDIA = ("participating media are rendered by sppm and ppm only (volume photons,
          "integrators/sppm_media.py); this integrator would ignore the medium and render a "
          "wrong image (photonmapper's beam radiance estimate and vcm/bdpt in media are issues "
          "13 and 14): use sppm, ppm or Mitsuba's volpath")
+PPM_MEDIA = ("ppm's eye pass is fixed, so each pixel keeps one free-flight sample for good: "
+             "image and region means are right, but the per-pixel error does not fall with "
+             "the iterations (relMSE flat at 0.22 from 5 to 20 s on the fog box); use sppm")
 #: The integrators that render participating media, and those that refuse them.
 MEDIA_INTEGRATORS = ("sppm", "ppm")
 NO_MEDIA = ("photonmapper", "vcm", "bdpt")
@@ -675,13 +678,17 @@ def _build_table() -> list:
         # ------------------------------------------------------------ media (issue 13): sppm and
         # ppm render them (compared with volpath); the others refuse them
         Entry("medium", "homogeneous", "interior of a null-bounded shape", edit=_medium("homogeneous"),
-              refused=_r(MEDIA, NO_MEDIA), names=("fog", "homogeneous", "ball"), reference="volpath"),
+              refused=_r(MEDIA, NO_MEDIA), limited=_r(PPM_MEDIA, "ppm"), names=("fog", "homogeneous", "ball"),
+              reference="volpath"),
         Entry("medium", "homogeneous", "sensor medium", edit=_medium("sensor"),
-              refused=_r(MEDIA, NO_MEDIA), names=("fog", "homogeneous", "sensor"), reference="volpath"),
+              refused=_r(MEDIA, NO_MEDIA), limited=_r(PPM_MEDIA, "ppm"), names=("fog", "homogeneous", "sensor"),
+              reference="volpath"),
         Entry("medium", "heterogeneous", "gridvolume, dielectric boundary", edit=_medium("heterogeneous"),
-              refused=_r(MEDIA, NO_MEDIA), names=("fog", "heterogeneous", "ball"), reference="volpath"),
+              refused=_r(MEDIA, NO_MEDIA), limited=_r(PPM_MEDIA, "ppm"), names=("fog", "heterogeneous", "ball"),
+              reference="volpath"),
         *[Entry("phase", p, "in a homogeneous medium", edit=_medium(p), refused=_r(MEDIA, NO_MEDIA),
-                names=("fog", "ball"), reference="volpath") for p in ("isotropic", "hg", "rayleigh")],
+                limited=_r(PPM_MEDIA, "ppm"), names=("fog", "ball"), reference="volpath")
+          for p in ("isotropic", "hg", "rayleigh")],
     ]
 
 

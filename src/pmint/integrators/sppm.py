@@ -802,7 +802,10 @@ class PPM(_ProgressivePhotonMapper):
     Hachisuka et al. 2008: the core of :monosp:`sppm` with the visible points of one fixed
     eye pass (one sample per pixel, at a random position in it): each pixel converges to
     the radiance at that one point, so pixels do not anti-alias (what SPPM fixes). Direct
-    light is still sampled anew every iteration.
+    light is still sampled anew every iteration. In participating media the same holds for
+    the free flight: a pixel keeps the one collision its eye pass sampled, so image and
+    region means are right but the per-pixel error does not fall with the iterations (use
+    :monosp:`sppm` there).
 """ + _DOC_PARAMS + r"""
     .. tabs::
 
