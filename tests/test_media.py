@@ -422,6 +422,11 @@ def test_automatic_radius_needs_a_scene_size():
 def test_no_kernel_compiled_after_the_first_iteration(het):
     """Media scenes too: the iterations after the first reuse its kernels (the wavefront's
     changing size and the shrinking radii are not baked into them)."""
+    import gc
+    # Scenes of earlier tests still awaiting collection would leave the process during the
+    # render, and every virtual call over a class (emitters, media) is traced for the
+    # instances alive: a kernel would recompile for that, not for this render.
+    gc.collect()
     scene = mi.load_dict(fog_box(res=8, het=het))
     integ = mi.load_dict({"type": "sppm", "photon_count": 20_000, "iterations": 3})
     dr.set_flag(dr.JitFlag.KernelHistory, True)
