@@ -107,6 +107,12 @@ def _means(key, build, name: str, entry) -> np.ndarray:
     emitter alive in the process, so a scene kept alive (e.g. a textured area light that
     cannot sample_spectrum) would change what other scenes' kernels trace."""
     if (key, name) not in _CACHE:
+        import gc
+        # Scenes of earlier tests (refusal checks keep theirs alive in the exception info)
+        # go first: with a second, identical hg phase function alive from the hg line's
+        # refusal check, Dr.Jit 1.5 emitted its eval_pdf callable twice into the sppm
+        # gather kernel ("invalid redefinition of function", an abort) in full-suite runs.
+        gc.collect()
         d, centres = build()
         scene = mi.load_dict(d)
         regions = _cell_regions(scene, centres) if centres else None
@@ -180,6 +186,7 @@ def test_support(entry, integrator):
         scene = _load(entry)
         with pytest.raises(Exception) as err:
             mi.render(scene, integrator=mi.load_dict(SETTINGS[integrator][0]), spp=1)
+        del scene
         refusal = _refusal(err.value)
         assert refusal is not None, f"{integrator} failed without a refusal: {err.value!r}"
         msg = str(refusal)
