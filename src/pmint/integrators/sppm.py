@@ -486,7 +486,7 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
         # Radii below the float32 position precision: warned once, at the start or when the
         # shrinking radius gets there (the scene far from the origin, or a tiny radius).
         precision_warned = trace and check_radius_precision(feat, self.NAME, "initial radius", r0)
-        self._table_size = self._table_size_v = None
+        self._table_size = {}   # per grid kind: fixed by the first pass (see _gather)
         counts = {"photons_stored": 0, "photons_dropped": 0, "paths_capped": 0}
         if media:
             counts["volume_photons_stored"] = 0
@@ -609,45 +609,37 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
                                self._lobes.null, self._media)
         counts["photons_dropped"] += pm.n_dropped
         counts["paths_capped"] += pm.n_capped
-        n = dr.width(vp.found)
         vol = None
         if pm.volume is not None:
-            vol = self._gather_volume(pm.volume, vp, radius_v, mean_rv, counts)
+            vol = self._gather(pm.volume, vp, mean_rv, "volume", counts,
+                               lambda p, g: gather_volume(p, g, vp, radius_v, self.max_depth))
         pm.volume = None
+        surface = self._gather(pm, vp, mean_r, "surface", counts,
+                               lambda p, g: gather_photons(p, g, vp, radius, self.max_depth,
+                                                           self._lobes.smooth_transmission))
+        return surface, vol
+
+    def _gather(self, pm, vp, mean_r, kind: str, counts, gather):
+        """(Φ, M) of one pass's photons ``pm`` (``kind`` "surface" or "volume": its own grid)
+        by ``gather(photons, grid)``."""
+        n = dr.width(vp.found)
         if len(pm) == 0:
-            return (dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)), vol
+            return dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
         # Emitter sampling has the paths of the depth-1 photons already.
         keep = pm.depth > 1 if self.direct == "emitter" else None
         # The table size is fixed by the first pass: Dr.Jit bakes it into the grid's counting
         # kernel (a scatter-add), so a size that follows each pass's photon count would
         # compile a new kernel whenever it crosses a power of two.
-        if self._table_size is None:
-            self._table_size = max(len(pm), 1024)
+        if self._table_size.get(kind) is None:
+            self._table_size[kind] = max(len(pm), 1024)
         # Cells of twice the mean radius: a query of a typical radius visits ~2x2x2 cells. The
         # pass's photons in grid order, the grid an index of 4-8 bytes per photon sharing
         # their positions (HashGrid index=False).
-        grid = HashGrid(pm.position, 2.0 * mean_r, table_size=self._table_size, active=keep,
-                        index=False)
+        grid = HashGrid(pm.position, 2.0 * mean_r, table_size=self._table_size[kind],
+                        active=keep, index=False)
         pm = pm.in_grid_order(grid)
-        counts["photons_stored"] += grid.n_points
-        phi, M = gather_photons(pm, grid, vp, radius, self.max_depth,
-                                self._lobes.smooth_transmission)
-        dr.eval(phi, M)
-        return (phi, M), vol
-
-    def _gather_volume(self, pv, vp, radius_v, mean_rv, counts):
-        """(Φ_v, M_v) of one pass's volume photons ``pv`` (sppm_media.py)."""
-        n = dr.width(vp.found)
-        if len(pv) == 0:
-            return dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
-        keep = pv.depth > 1 if self.direct == "emitter" else None
-        if self._table_size_v is None:
-            self._table_size_v = max(len(pv), 1024)
-        grid = HashGrid(pv.position, 2.0 * mean_rv, table_size=self._table_size_v, active=keep,
-                        index=False)
-        pv = pv.in_grid_order(grid)
-        counts["volume_photons_stored"] += grid.n_points
-        phi, M = gather_volume(pv, grid, vp, radius_v, self.max_depth)
+        counts["photons_stored" if kind == "surface" else "volume_photons_stored"] += grid.n_points
+        phi, M = gather(pm, grid)
         dr.eval(phi, M)
         return phi, M
 
