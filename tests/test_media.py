@@ -273,6 +273,118 @@ def test_ppm_and_photon_direct_agree_with_volpath():
         assert diff <= tol, f"{props['type']}: {desc}"
 
 
+#: photonmapper (beam radiance estimate): relative bias of the image mean at the settings of
+#: the test below (50 K global + 50 K volume photon paths, 24x24, 4 seeds x 2 spp), measured
+#: 2026-12-21 against volpath (8 x 512 spp): homogeneous -1.6 % (se 0.4 %), heterogeneous
+#: -1.2 % (0.3 %), hg -3.4 % (0.3 %; -1.8 % with 200 K photons: the spheres shrink). The
+#: spheres of photons near a wall reach through it, as sppm's balls do.
+PM_MEDIA_BIAS = 0.05
+PM_SMALL = {"type": "photonmapper", "max_depth": 6, "global_photons": 50_000,
+            "caustic_photons": 0, "volume_photons": 50_000, "hide_emitters": True}
+
+
+@pytest.mark.parametrize("case", ["homogeneous", "hg"])
+def test_photonmapper_agrees_with_volpath_in_a_fog_box(case):
+    """(Heterogeneous media: the support matrix's gridvolume line, against volpath.)"""
+    d = fog_box(res=24, het=case == "heterogeneous", hg=0.6 if case == "hg" else None)
+    scene = mi.load_dict(d)
+    ref = _volpath(case + "24", scene, 6)
+    got = _means(scene, PM_SMALL, 4, spp=2)
+    diff, tol, desc = _agree(ref, got, PM_MEDIA_BIAS)
+    assert diff <= tol, desc
+    integ = mi.load_dict(PM_SMALL)
+    mi.render(scene, integrator=integ, spp=1)
+    assert integ.stats["volume_photons_stored"] > 0 and integ.stats["volume_radius_median"] > 0
+
+
+@pytest.mark.parametrize("het", [False, True], ids=["homogeneous", "heterogeneous"])
+def test_photonmapper_compiles_no_kernel_in_a_second_render(het):
+    """A second render of a media scene (another seed: other photon and sphere counts, other
+    batch sizes) reuses every kernel of the first: no size or radius baked into one."""
+    import gc
+    gc.collect()   # (as in test_no_kernel_compiled_after_the_first_iteration)
+    scene = mi.load_dict(fog_box(res=8, het=het))
+    props = {**PM_SMALL, "global_photons": 10_000, "volume_photons": 10_000}
+    mi.render(scene, integrator=mi.load_dict(props), spp=1, seed=0)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        mi.render(scene, integrator=mi.load_dict(props), spp=1, seed=1)
+        compiled = [k for k in dr.kernel_history()
+                    if k.get("type") == dr.KernelType.JIT and not k.get("cache_hit")]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert not compiled, [(k.get("size"), k.get("operation_count")) for k in compiled]
+
+
+def test_photonmapper_single_scattering_converges_to_quadrature():
+    """The beam radiance estimate alone (max_depth 2: camera -> one medium scattering ->
+    light; no surface map in a black enclosure): the image converges to the closed-form
+    single-scattering image as the volume photons grow (per-pixel RMSE falls, bias and
+    noise shrink with the spheres), and its mean is within the measured bias (+2.7 % se
+    1.3 % at 100 K paths, 0.0 % se 0.6 % at 400 K, 8 seeds each)."""
+    import media_analytic as A
+    cfg = dict(light=(1.2, 0.4, 1.2), origin=(0.0, 0.0, 0.0), target=(0.0, 0.0, 1.0),
+               up=(0.0, 1.0, 0.0), fov=60.0, res=12)
+    exact = A.single_scatter_image(0.4, 0.5, 10.0, subpixels=8, enclosure_radius=4.0, **cfg)
+    scene = mi.load_dict(A.single_scatter_scene(0.4, 0.5, 10.0, enclosure_radius=4.0, **cfg))
+    rmse, means = [], []
+    for n in (20_000, 200_000):
+        integ = mi.load_dict({"type": "photonmapper", "max_depth": 2, "volume_photons": n,
+                              "volume_direct": "photons"})
+        img = np.array(mi.render(scene, integrator=integ, spp=1, seed=3), dtype=np.float64)[..., :3]
+        assert np.isfinite(img).all()
+        rmse.append(float(np.sqrt(np.mean((img - exact) ** 2))))
+        means.append(img.mean() / exact.mean())
+    # k-NN spheres: a ray crosses ~N^(1/3) of them, so the per-pixel noise falls as N^(-1/6)
+    # (0.68x for 10x the photons; measured 0.73x with the bias)
+    assert rmse[1] < 0.85 * rmse[0], rmse
+    assert abs(means[1] - 1) < 0.04, means
+
+
+def test_photonmapper_single_scattering_by_emitter_sampling_is_unbiased():
+    """volume_direct=emitter: single scattering along camera rays by one
+    free flight and emitter sampling per segment, no photons (max_depth 2): the image mean
+    agrees with the closed form within the t-test alone (8 seeds)."""
+    import media_analytic as A
+    cfg = dict(light=(1.2, 0.4, 1.2), origin=(0.0, 0.0, 0.0), target=(0.0, 0.0, 1.0),
+               up=(0.0, 1.0, 0.0), fov=60.0, res=12)
+    exact = A.single_scatter_image(0.4, 0.5, 10.0, subpixels=8, enclosure_radius=4.0, **cfg)
+    scene = mi.load_dict(A.single_scatter_scene(0.4, 0.5, 10.0, enclosure_radius=4.0, **cfg))
+    got = _means(scene, {"type": "photonmapper", "max_depth": 2, "volume_photons": 1000,
+                         "volume_direct": "emitter"}, 8, spp=16)
+    want = float(exact.mean())
+    se = got.std(ddof=1) / math.sqrt(len(got))
+    t = stats.t.ppf(1 - MEDIA_ALPHA / 2, len(got) - 1)
+    assert abs(got.mean() - want) <= t * se, \
+        f"{got.mean():.5g} vs exact {want:.5g} (rel {got.mean() / want - 1:+.2%}, se {se / want:.2%})"
+    assert se < 0.02 * want
+
+
+def test_a_medium_only_the_camera_is_in_is_refused():
+    """A sensor medium that no shape or emitter references: only camera paths would travel
+    in it (Mitsuba's paths carry their medium), photons never; the photon integrators say
+    so, naming the medium and the sensor, instead of rendering it without its light."""
+    d = fog_box(res=8)
+    d["light"].pop("exterior")
+    scene = mi.load_dict(d)
+    for name in ("photonmapper", "sppm", "ppm"):
+        with pytest.raises(Exception) as err:
+            mi.render(scene, integrator=mi.load_dict({"type": name}), spp=1)
+        msg = repr(err.value) + repr(err.value.__cause__)
+        assert "fog" in msg and "sensor" in msg and "exterior" in msg, msg
+
+
+def test_photonmapper_needs_a_scene_size_in_media():
+    import media_analytic as A
+    cfg = dict(light=(1.2, 0.4, 1.2), origin=(0.0, 0.0, 0.0), target=(0.0, 0.0, 1.0), res=4)
+    scene = mi.load_dict(A.single_scatter_scene(0.4, 0.5, 10.0, **cfg))
+    with pytest.raises(Exception) as err:
+        mi.render(scene, integrator=mi.load_dict({"type": "photonmapper"}), spp=1)
+    msg = repr(err.value) + repr(err.value.__cause__)
+    assert "volume_lookup_radius" in msg, msg
+
+
 def test_medium_inside_a_dielectric_against_its_reference(request):
     """scenes/glass-of-liquid.xml (a milky hg medium inside a dielectric cube, large area
     light): 4 x 4 block means of sppm (global mode, independent iterations) against the
@@ -328,6 +440,11 @@ def test_furnace_medium_sphere_of_albedo_one():
                     "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
                     "film": {"type": "hdrfilm", "width": 12, "height": 12, "rfilter": {"type": "box"}}}}
     scene = mi.load_dict(d)
+    integ = mi.load_dict({"type": "photonmapper", "volume_photons": 200_000})
+    img = np.array(mi.render(scene, integrator=integ, spp=2, seed=1))[..., :3]
+    assert np.isfinite(img).all()
+    # measured -2.4 % at 100 K paths: spheres that reach out of the ball
+    assert img.mean() == pytest.approx(1.0, abs=0.03), ("photonmapper", img.mean())
     for mode in ("per_pixel", "global"):
         integ = mi.load_dict({"type": "sppm", "max_depth": -1, "photon_count": 100_000,
                               "iterations": 8, "radius_mode": mode})
@@ -336,20 +453,26 @@ def test_furnace_medium_sphere_of_albedo_one():
         assert img.mean() == pytest.approx(1.0, abs=0.03), (mode, img.mean())
 
 
+STIFF_PROPS = {"sppm": ({"type": "sppm", "max_depth": 6, "photon_count": 20_000,
+                         "iterations": 4, "hide_emitters": True}, 0),
+               "photonmapper": ({"type": "photonmapper", "max_depth": 6, "global_photons": 20_000,
+                                 "caustic_photons": 0, "volume_photons": 20_000,
+                                 "hide_emitters": True}, 1)}
+
+
+@pytest.mark.parametrize("name", list(STIFF_PROPS))
 @pytest.mark.parametrize("sigma,albedo", [(1e-4, 0.8), (1e3, 0.8), (5.0, 0.0), (5.0, 1.0)])
-def test_stiff_media_stay_finite(sigma, albedo):
+def test_stiff_media_stay_finite(sigma, albedo, name):
     """Thin haze to nearly opaque fog, pure absorption and pure scattering: finite images;
     thin haze renders like the box without fog, opaque fog hides the walls."""
+    props, spp = STIFF_PROPS[name]
     scene = mi.load_dict(fog_box(res=8, sigma=sigma, albedo=albedo))
-    integ = mi.load_dict({"type": "sppm", "max_depth": 6, "photon_count": 20_000,
-                          "iterations": 4, "hide_emitters": True})
-    img = np.array(mi.render(scene, integrator=integ))[..., :3]
+    img = np.array(mi.render(scene, integrator=mi.load_dict(props), spp=spp))[..., :3]
     assert np.isfinite(img).all() and (img >= 0).all()
     if sigma == 1e-4:
         clear = np.array(mi.render(mi.load_dict({**fog_box(res=8), "fog": {
             "type": "homogeneous", "sigma_t": 1e-9, "albedo": 0.0, "id": "fog"}}),
-            integrator=mi.load_dict({"type": "sppm", "max_depth": 6, "photon_count": 20_000,
-                                     "iterations": 4, "hide_emitters": True})))[..., :3]
+            integrator=mi.load_dict(props), spp=spp))[..., :3]
         assert img.mean() == pytest.approx(clear.mean(), rel=0.05)
     if sigma == 1e3:
         # walls 3.9 units away behind 1e3 extinction: only the fog right at the camera
@@ -369,7 +492,7 @@ def test_medium_without_emitter_and_heterogeneous_empty_regions():
 
 def test_media_refused_by_integrators_that_ignore_them():
     scene = mi.load_dict(fog_box(res=8))
-    for name in ("photonmapper", "vcm", "bdpt"):
+    for name in ("vcm", "bdpt"):
         with pytest.raises(Exception) as err:
             mi.render(scene, integrator=mi.load_dict({"type": name}), spp=1)
         msg = repr(err.value) + repr(err.value.__cause__)

@@ -35,7 +35,8 @@ SETTINGS = {
     "path": ({"type": "path", "max_depth": DEPTH}, 64),
     "volpath": ({"type": "volpath", "max_depth": DEPTH}, 64),   # the media lines' reference
     "photonmapper": ({"type": "photonmapper", "max_depth": DEPTH, "global_photons": 40_000,
-                      "caustic_photons": 40_000, "direct_samples": 4, "glossy_samples": 4}, 4),
+                      "caustic_photons": 40_000, "volume_photons": 40_000, "direct_samples": 4,
+                      "glossy_samples": 4}, 4),
     "sppm": ({"type": "sppm", "max_depth": DEPTH, "photon_count": 100_000, "camera_samples": 4}, 1),
     "ppm": ({"type": "ppm", "max_depth": DEPTH, "photon_count": 40_000}, 4),
     "vcm": ({"type": "vcm", "max_depth": DEPTH}, 4),
@@ -265,7 +266,7 @@ def test_textured_area_emitter_power():
 
 
 def test_media_refusal_names_medium_and_shape_in_every_integrator():
-    """photonmapper, vcm and bdpt refuse media, naming the medium and the shape; sppm and
+    """vcm and bdpt refuse media, naming the medium and the shape; photonmapper, sppm and
     ppm render them (their lines of the matrix compare with volpath)."""
     scene = mi.load_dict(support.find("homogeneous (interior of a null-bounded shape)").edit(support.emitter_stage()))
     for name in support.INTEGRATORS:

@@ -35,16 +35,20 @@ class UnsupportedScene(ValueError):
 
 
 # ---------------------------------------------------------------------- reasons (one each)
-MEDIA = ("participating media are rendered by sppm and ppm only (volume photons, "
-         "integrators/sppm_media.py); this integrator would ignore the medium and render a "
-         "wrong image (photonmapper's beam radiance estimate and vcm/bdpt in media are issues "
-         "13 and 14): use sppm, ppm or Mitsuba's volpath")
+MEDIA = ("participating media are rendered by photonmapper, sppm and ppm only (volume "
+         "photons: integrators/photonmapper_media.py, integrators/sppm_media.py); this "
+         "integrator would ignore the medium and render a wrong image (vcm/bdpt in media "
+         "are issue 14): use photonmapper, sppm or Mitsuba's volpath")
+CAMERA_ONLY_MEDIUM = ("only camera paths would travel in it (a Mitsuba path carries its "
+                      "medium), while the photons that carry the light never enter it. Declare "
+                      "the medium the emitters sit in as well: the light shapes' `exterior` (or "
+                      "a point/spot light's `medium`), or bound it by a shape's `interior`")
 PPM_MEDIA = ("ppm's eye pass is fixed, so each pixel keeps one free-flight sample for good: "
              "image and region means are right, but the per-pixel error does not fall with "
              "the iterations (relMSE flat at 0.22 from 5 to 20 s on the fog box); use sppm")
 #: The integrators that render participating media, and those that refuse them.
-MEDIA_INTEGRATORS = ("sppm", "ppm")
-NO_MEDIA = ("photonmapper", "vcm", "bdpt")
+MEDIA_INTEGRATORS = ("photonmapper", "sppm", "ppm")
+NO_MEDIA = ("vcm", "bdpt")
 NULL_LOBE = ("its null (pass-through) component is not handled yet by vcm and bdpt: their "
              "sub-paths would treat the pass-through as a scattering vertex (measured today: "
              "mask +1.7 % in vcm; the MIS quantities need the null pass left out, issue 14); "
@@ -99,10 +103,24 @@ def _describe(obj) -> str:
 # ---------------------------------------------------------------------- the scene checks
 def check_media(scene: mi.Scene, sensor, integrator: str) -> None:
     """Refuse any medium a shape (shape groups' too), the sensor or an emitter references,
-    unless ``integrator`` renders media (MEDIA_INTEGRATORS)."""
+    unless ``integrator`` renders media (MEDIA_INTEGRATORS). Those refuse a sensor medium
+    that no shape and no emitter references: in Mitsuba a path carries its medium, so only
+    camera paths would travel in it, and the photons that carry the light never enter it."""
     if integrator in MEDIA_INTEGRATORS:
+        m = sensor.get_medium() if sensor is not None else None
+        if m is not None:
+            refs = {id(em.get_medium()) for em in scene.emitters()}
+            for shape, _, _ in scene_shapes(scene):
+                refs |= {id(shape.interior_medium()), id(shape.exterior_medium())}
+            if id(m) not in refs:
+                raise UnsupportedScene(
+                    f"{integrator}: the medium {_describe(m)} of sensor {_describe(sensor)} is "
+                    f"referenced by no shape and no emitter: {CAMERA_ONLY_MEDIUM}")
         return
     refs = []
+    for s in ([sensor] if sensor is not None else []):   # first: the one a user looks at
+        if s.get_medium() is not None:
+            refs.append(f"medium {_describe(s.get_medium())} of sensor {_describe(s)}")
     for shape, inst, _ in scene_shapes(scene):
         where = f"shape '{shape.id()}'" + (f" (in instance '{inst.id()}')" if inst is not None
                                            and inst is not shape else "")
@@ -110,9 +128,6 @@ def check_media(scene: mi.Scene, sensor, integrator: str) -> None:
                           ("exterior", shape.exterior_medium())):
             if med is not None:
                 refs.append(f"medium {_describe(med)} as the {side} of {where}")
-    for s in ([sensor] if sensor is not None else []):
-        if s.get_medium() is not None:
-            refs.append(f"medium {_describe(s.get_medium())} of sensor {_describe(s)}")
     for em in scene.emitters():
         if em.get_medium() is not None:
             refs.append(f"medium {_describe(em.get_medium())} of emitter {_describe(em)}")
@@ -481,7 +496,9 @@ def _medium(where):
             fog["phase"] = {"type": where}
         s["fog"] = fog
         if where == "sensor":
+            # The camera and the light in one fog (the light's shape emits into its exterior)
             s["sensor"]["medium"] = {"type": "ref", "id": "fog"}
+            s["light"]["exterior"] = {"type": "ref", "id": "fog"}
         else:
             s["ball"]["interior"] = {"type": "ref", "id": "fog"}
             s["ball"]["bsdf"] = {"type": "null"} if where == "homogeneous" else {"type": "dielectric"}

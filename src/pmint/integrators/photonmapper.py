@@ -14,6 +14,7 @@ non-delta and delta lobes of the BSDF:
 from __future__ import annotations
 
 import logging
+import math
 
 import drjit as dr
 import mitsuba as mi
@@ -24,6 +25,8 @@ from ..params import Params
 from ..scene_info import check_radius_precision, scene_features
 from ..search.grid import HashGrid
 from ..support import check_scene
+from ..tracing.media import (after_surface, march, sample_channel, sample_emitter_medium,
+                             scene_media, sensor_medium, SceneMedia, walk_to_event)
 from ..tracing.photons import trace_photons
 from ..tracing.rays import sample_emitter_visible, spawn_ray
 from ..tracing.transport import (has_delta_scatter, has_null, has_smooth_transmission,
@@ -31,6 +34,8 @@ from ..tracing.transport import (has_delta_scatter, has_null, has_smooth_transmi
                                  SceneLobes)
 from .common import (RNG, Film, accumulator, add_at, begin_render, compact, mis_power,
                      plain_seed, seed_hash)
+from .photonmapper_media import (beam_radiance, build_volume_map, point_radiance,
+                                 single_scattering)
 
 log = logging.getLogger("pmint")
 
@@ -88,6 +93,26 @@ class PhotonMapper(mi.SamplingIntegrator):
      * - caustic_lookup_size
        - |int|
        - Photons per caustic-map estimate; 0 as above. (Default: 120)
+     * - volume_photons
+       - |int|
+       - Photon paths traced for the volume photon map in scenes with participating
+         media (their records at real medium collisions; 0: no volume map, so light
+         scattered in media is missing). Ignored without media. (Default: 250000)
+     * - volume_lookup_size
+       - |int|
+       - k of the volume photons' radii: each volume photon's sphere reaches its k-th
+         nearest volume photon, itself included (Jarosz et al. 2008). (Default: 16)
+     * - volume_lookup_radius
+       - |float|
+       - Largest radius of a volume photon's sphere, relative like the above. (Default: 0.05)
+     * - volume_direct
+       - |string|
+       - Single scattering along camera rays (light -> one medium scattering -> camera,
+         also through delta chains): ``photons``: the beam estimate counts all volume
+         photons (low noise, the kernel's bias); ``emitter``: one free-flight distance per
+         segment and emitter sampling through media there (unbiased, noisier at equal time:
+         measured 18-100x the beam estimate's variance of the fog box's image mean; the
+         beam estimate then counts photons of two or more segments only). (Default: photons)
      * - min_photons
        - |int|
        - Estimates that find fewer photons than this are zero (seed: 5). (Default: 5)
@@ -145,7 +170,17 @@ class PhotonMapper(mi.SamplingIntegrator):
     ``spp`` of ``mi.render`` is the number of camera samples per pixel. Both maps are
     traced once per render call with seeds derived from its ``seed``. What the scene
     does not need is left out (no delta BSDF: no caustic map; no non-delta BSDF: no
-    photon maps at all) and reported in :attr:`stats` and the ``pmint`` logger.
+    surface photon maps; no medium: no volume map) and reported in :attr:`stats` and the
+    ``pmint`` logger.
+
+    **Participating media** (homogeneous and heterogeneous media, any phase function,
+    media bounded by ``null`` or dielectric surfaces, a sensor inside a medium): photons
+    sample free flights and scatter in media (tracing/photons.py); the volume photons form
+    a third map, and the radiance scattered in media towards camera rays, delta chains and
+    final-gather rays is the beam radiance estimate of Jarosz, Zwicker & Jensen 2008
+    (photonmapper_media.py): every volume photon's sphere the ray crosses, weighted by the
+    transmittance to it and the phase function. Surfaces seen through a medium take its
+    transmittance, their direct light emitter sampling through media.
 
     .. tabs::
 
@@ -171,6 +206,10 @@ class PhotonMapper(mi.SamplingIntegrator):
         self.lookup_size = p.int("lookup_size", 120, 0)
         self.caustic_lookup_size = p.int("caustic_lookup_size", 120, 0)
         self.min_photons = p.int("min_photons", 5, 0)
+        self.volume_photons = p.int("volume_photons", 250_000, 0)
+        self.volume_lookup_size = p.int("volume_lookup_size", 16, 1, 4096)
+        self.volume_lookup_radius = p.float("volume_lookup_radius", 0.05, 0.0, 1e3, min_open=True)
+        self.volume_direct = p.choice("volume_direct", "photons", ("photons", "emitter"))
         self.kernel = p.choice("kernel", "box", KERNELS)
         self.direct_samples = p.int("direct_samples", 16, 0)
         self.glossy_samples = p.int("glossy_samples", 32, 0)
@@ -185,6 +224,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         #: What the last render built and left out (for users and tests).
         self.stats: dict = {}
         self._lobes = SceneLobes(False, False)   # the render's scene's (tracing/transport.py)
+        self._media = SceneMedia(False, False, False)   # ... and its media (tracing/media.py)
 
     # ------------------------------------------------------------------ maps
     def build_maps(self, scene: mi.Scene, seed: int) -> dict:
@@ -196,8 +236,8 @@ class PhotonMapper(mi.SamplingIntegrator):
                 "radius_caustic": self.caustic_lookup_radius * R,
                 # Static: estimates count photons from both sides where a BSDF transmits,
                 # walks step over null components (tracing/transport.py).
-                "lobes": scene_lobes(scene)}
-        self._lobes = maps["lobes"]
+                "lobes": scene_lobes(scene), "media": scene_media(scene)}
+        self._lobes, self._media = maps["lobes"], maps["media"]
         want_global = self.global_photons > 0
         want_caustic = self.caustic_photons > 0 and self.final_gather
         if not feat.has_smooth:
@@ -227,7 +267,8 @@ class PhotonMapper(mi.SamplingIntegrator):
             pm = trace_photons(scene, n, seed=seed_hash(seed, key), max_depth=photon_depth,
                                rr_depth=self.rr_depth, caustic_only=caustic_only,
                                name=name.replace("_map", "_photons"),
-                               null=maps["lobes"].null)
+                               null=maps["lobes"].null, media=maps["media"])
+            pm.volume = None   # the volume map has paths of its own (volume_photons)
             capped += pm.n_capped
             dropped += pm.n_dropped
             r = maps["radius_" + name.split("_")[0]]
@@ -256,6 +297,29 @@ class PhotonMapper(mi.SamplingIntegrator):
             if len(pm) == 0:
                 left_out[name] = "photon tracing stored no photon (nothing reached a non-delta surface)"
                 maps[name] = None
+        maps["volume_map"] = None
+        if maps["media"] and self.volume_photons > 0 and feat.n_emitters > 0 and \
+                self.max_depth != 1:
+            if not (math.isfinite(R) and R > 0):
+                raise ValueError(
+                    "photonmapper: `volume_lookup_radius` is relative to the radius of the "
+                    "scene's bounding sphere, and this scene has no shape to size it (a "
+                    "medium with no surfaces): add a shape, e.g. a large sphere with a "
+                    "`null` BSDF around what the camera sees")
+            pass_v = trace_photons(scene, self.volume_photons, seed=seed_hash(seed, 3),
+                                   max_depth=-1 if self.max_depth == -1 else self.max_depth - 1,
+                                   rr_depth=self.rr_depth, name="volume_photons",
+                                   null=maps["lobes"].null, media=maps["media"])
+            capped += pass_v.n_capped
+            dropped += pass_v.n_dropped
+            pv, pass_v = pass_v.volume, None   # the pass's surface records are not kept
+            maps["volume_map"] = build_volume_map(pv, self.volume_lookup_size,
+                                                  self.volume_lookup_radius * R)
+            if maps["volume_map"] is None:
+                left_out["volume_map"] = "photon tracing stored no volume photon"
+        elif maps["media"]:
+            left_out["volume_map"] = ("volume_photons is 0" if self.volume_photons == 0 else
+                                      "no emitter, or max_depth 1")
         maps["irradiance_cache"] = None
         if maps.get("global_map") is not None and self.final_gather and \
                 self.gather_lookup == "precomputed" and self.max_depth == -1:
@@ -268,6 +332,8 @@ class PhotonMapper(mi.SamplingIntegrator):
             "left_out": left_out,
             "global_photons_stored": len(maps["global_map"]) if maps.get("global_map") else 0,
             "caustic_photons_stored": len(maps["caustic_map"]) if maps.get("caustic_map") else 0,
+            "volume_photons_stored": len(maps["volume_map"].photons) if maps["volume_map"] else 0,
+            "volume_radius_median": maps["volume_map"].radius_median if maps["volume_map"] else 0.0,
             "global_paths": self.global_photons if maps.get("global_map") else 0,
             "caustic_paths": self.caustic_photons if maps.get("caustic_map") else 0,
             # Photon paths cut by the safety cap (max_depth -1) and non-finite records dropped.
@@ -284,7 +350,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         seed = plain_seed(seed)
         if spp == 0:
             spp = sensor.sampler().sample_count()
-        self._lobes = scene_lobes(scene)
+        self._lobes, self._media = scene_lobes(scene), scene_media(scene)
         with dr.suspend_grad():
             maps = self.build_maps(scene, seed)
             film = Film(sensor)
@@ -320,8 +386,9 @@ class PhotonMapper(mi.SamplingIntegrator):
             if depth > 0 or not self.hide_emitters:
                 add_at(E, beta * si.emitter(scene).eval(si) * w, lanes)
 
+        medium = sensor_medium(film.sensor, n) if self._media else None
         self.walk_delta_chain(scene, ray, beta, dr.arange(mi.UInt32, n), rng, emitted, None,
-                              max_depth=self.camera_walk_depth())
+                              max_depth=self.camera_walk_depth(), medium=medium)
         dr.eval(E)
         return E, pos
 
@@ -341,46 +408,68 @@ class PhotonMapper(mi.SamplingIntegrator):
             if depth > 0 or not self.hide_emitters:
                 add_at(L, beta * si.emitter(scene).eval(si) * w_e, lanes)
 
-        def shade(depth, si, beta, lanes):
+        def shade(depth, si, beta, lanes, medium):
             # f_r,D part: direct light, caustics, final gathering.
             left = self.segments_left(depth + 1)
             if left is None or left >= 1:
-                Lv = self.shade(scene, maps, si, seed_hash(seed, index, depth), left)
+                Lv = self.shade(scene, maps, si, seed_hash(seed, index, depth), left, medium)
                 add_at(L, beta * Lv, lanes)
 
+        def in_medium(depth, value, lanes):
+            add_at(L, value, lanes)
+
+        medium = sensor_medium(film.sensor, n) if self._media else None
         self.walk_delta_chain(scene, ray, beta, dr.arange(mi.UInt32, n), rng, emitted, shade,
-                              max_depth=self.camera_walk_depth())
+                              max_depth=self.camera_walk_depth(), medium=medium,
+                              on_volume=in_medium, maps=maps,
+                              volume_limit=lambda depth: self.segments_left(depth + 1),
+                              single=self.volume_direct == "emitter")
         dr.eval(L)
         return L, pos
 
     def walk_delta_chain(self, scene, ray, beta, lanes, rng, on_hit, on_smooth, si=None,
-                         max_depth=None):
+                         max_depth=None, medium=None, on_volume=None, maps=None,
+                         volume_limit=None, single=False):
         """Follow rays through delta lobes (f_r,S: recursion), up to max_specular_depth.
 
         At every vertex ``on_hit(depth, si, beta, lanes)`` sees the hit (valid or not);
-        at non-delta vertices ``on_smooth(depth, si, beta, lanes)`` gets a compact batch
-        (``on_smooth`` None: nothing is batched).
+        at non-delta vertices ``on_smooth(depth, si, beta, lanes, medium)`` gets a compact
+        batch (``on_smooth`` None: nothing is batched; ``medium`` None without media).
         The wavefront is compacted at every bounce, so the few lanes that continue
         through glass and mirrors cost only themselves. ``si``: the first hit, if known.
+
+        Scenes with media: the rays travel in ``medium`` (per lane) and every segment takes
+        the transmittance of its media; ``on_volume(depth, value, lanes)`` receives β times
+        the beam radiance estimate of each segment (``maps``' volume map; photons of at
+        most ``volume_limit(depth)`` segments, None: any); ``single``: single scattering
+        by emitter sampling instead of the depth-1 photons (``volume_direct``).
         """
         ctx_delta = delta_context()
         null = self._lobes.null   # static: null components are stepped over, not vertices
+        media = self._media       # static: media are stepped through
         max_depth = self.max_specular_depth if max_depth is None else max_depth
+        channel = sample_channel(rng.next_1d(), media.spectral) if media else None
         for depth in range(max_depth + 1):
             if si is None or depth > 0:
-                si, beta = intersect(scene, ray, rng, True, null, beta)
+                if media:
+                    si, beta, medium = self.march(scene, maps, ray, medium, beta, lanes, rng,
+                                                  channel, on_volume, depth, volume_limit,
+                                                  single=single)
+                else:
+                    si, beta = intersect(scene, ray, rng, True, null, beta)
             on_hit(depth, si, beta, lanes)
             valid = si.is_valid()
             bsdf = si.bsdf(ray)
             flags = bsdf.flags()
             smooth = valid & mi.has_flag(flags, mi.BSDFFlags.Smooth)
-            delta = valid & (has_delta_scatter(flags) if null else
+            delta = valid & (has_delta_scatter(flags) if null or media else
                              mi.has_flag(flags, mi.BSDFFlags.Delta))
             dr.eval(si, smooth, delta)
             idx, keep_w = compact(smooth) if on_smooth is not None else (mi.UInt32(), None)
             if dr.width(idx):
                 batch = (dr.gather(mi.SurfaceInteraction3f, si, idx),
-                         dr.gather(mi.Spectrum, beta, idx) * keep_w, dr.gather(mi.UInt32, lanes, idx))
+                         dr.gather(mi.Spectrum, beta, idx) * keep_w, dr.gather(mi.UInt32, lanes, idx),
+                         dr.gather(mi.MediumPtr, medium, idx) if media else None)
                 dr.eval(batch)  # padded or not, the kernels that follow read the same inputs
                 on_smooth(depth, *batch)
             if depth == max_depth:
@@ -388,14 +477,48 @@ class PhotonMapper(mi.SamplingIntegrator):
             bs, w = sample_lobes(bsdf, ctx_delta, si, rng.next_1d(), rng.next_2d(), delta, null)
             beta = beta * w
             alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
-            ray = spawn_ray(si, si.to_world(bs.wo))
+            wo = si.to_world(bs.wo)
+            ray = spawn_ray(si, wo)
+            if media:   # leaving a medium boundary: the medium of the side the ray goes to
+                medium = after_surface(si, wo, medium)
+                dr.eval(medium)
             dr.eval(alive, beta, ray, rng.pcg.state)
             keep, keep_w = compact(alive)
             if dr.width(keep) == 0:
                 break
             g = lambda x: dr.gather(type(x), x, keep)
             ray, beta, lanes, rng = g(ray), g(beta) * keep_w, g(lanes), rng.take(keep)
+            if media:
+                medium, channel = g(medium), g(channel)
             dr.eval(ray, beta, lanes, rng.pcg.state, rng.pcg.inc)
+
+    def march(self, scene, maps, ray, medium, beta, lanes, rng, channel, on_volume=None,
+              depth=0, volume_limit=None, active=True, single=False):
+        """One ray through media to its next surface (tracing/media.py ``march``):
+        (si, β · transmittance, medium at si). ``on_volume(depth, value, lanes)`` gets
+        β times the beam radiance estimate of the way (photonmapper_media.py), plus its
+        single scattering by emitter sampling if ``single``."""
+        vmap = maps.get("volume_map") if maps is not None else None
+        on_segment = None
+        limit = None if volume_limit is None else volume_limit(depth)
+        if on_volume is not None and (vmap is not None or single) and \
+                (limit is None or limit >= 1):
+            lim = None if limit is None else dr.opaque(mi.UInt32, limit)
+            key = lanes * 0x2545F491 + dr.opaque(mi.UInt32, depth)
+
+            def on_segment(o, d, t, med, w, act):
+                Lm = beam_radiance(vmap, o, d, t, med, self.kernel, act, lim,
+                                   self._media.heterogeneous, key, channel,
+                                   min_depth=2 if single else 1)
+                if single:
+                    Lm += single_scattering(scene, o, d, t, med, act, rng.pcg, channel,
+                                            self._media, self._lobes.null)
+                Lm = beta * w * Lm
+                dr.eval(Lm)
+                on_volume(depth, Lm, lanes)
+        si, w, medium = march(scene, ray, medium, rng.pcg, channel, active, self._media,
+                              self._lobes.null, on_segment)
+        return si, beta * w, medium
 
     def camera_walk_depth(self) -> int:
         """Delta bounces a camera path follows: max_specular_depth, and no more than
@@ -462,10 +585,11 @@ class PhotonMapper(mi.SamplingIntegrator):
             dr.eval(L)
         return L
 
-    def shade(self, scene, maps, si, seed, left=None):
+    def shade(self, scene, maps, si, seed, left=None, medium=None):
         """f_r,D · L_i at camera vertices ``si`` (a compact batch).
 
         ``left``: segments a light path may have from these vertices (None: unlimited).
+        ``medium``: scenes with media, the medium on the side the camera ray arrived from.
         """
         n = dr.width(si.p)
         if not self.final_gather:
@@ -478,15 +602,17 @@ class PhotonMapper(mi.SamplingIntegrator):
         for c0 in range(0, n, step):
             c = dr.arange(mi.UInt32, c0, min(n, c0 + step))
             si_c = dr.gather(mi.SurfaceInteraction3f, si, c)
-            L = self.direct(scene, si_c, seed_hash(seed, c0, 1))
+            m_c = dr.gather(mi.MediumPtr, medium, c) if self._media else None
+            L = self.direct(scene, si_c, seed_hash(seed, c0, 1), m_c)
             L += self.estimate(maps, "caustic", si_c, photon_depth=left)
-            L += self.final_gathering(scene, maps, si_c, seed_hash(seed, c0, 2), left)
+            L += self.final_gathering(scene, maps, si_c, seed_hash(seed, c0, 2), left, m_c)
             dr.scatter(out, L, c)
             dr.eval(out)  # a scatter target must not stay dirty into the next chunk's loops
         return out
 
-    def direct(self, scene, si, seed):
-        """Direct illumination by emitter sampling, MIS-weighted against BSDF sampling."""
+    def direct(self, scene, si, seed, medium=None):
+        """Direct illumination by emitter sampling, MIS-weighted against BSDF sampling
+        (through media: the shadow ray's transmittance, tracing/media.py)."""
         Nd, Ng = self.direct_samples, self.glossy_samples
         n = dr.width(si.p)
         if Nd == 0:
@@ -494,14 +620,21 @@ class PhotonMapper(mi.SamplingIntegrator):
         si, owner, rng = replicate(si, Nd, seed)
         bsdf = si.bsdf()
         null = self._lobes.null
-        ds, em_w = sample_emitter_visible(scene, si, rng.next_2d(), null=null)
+        if self._media:
+            medium = dr.gather(mi.MediumPtr, medium, owner)
+            channel = sample_channel(rng.next_1d(), self._media.spectral)
+            ds, em_w = sample_emitter_medium(scene, si, si, True, medium, rng.next_2d(),
+                                             rng.pcg, channel, True, self._media, null)
+        else:
+            ds, em_w = sample_emitter_visible(scene, si, rng.next_2d(), null=null)
         wo = si.to_local(ds.d)
         f, pdf_b = bsdf.eval_pdf(smooth_context(), si, wo, ds.pdf > 0)
         mis = dr.select(ds.delta, 1.0, mis_power(Nd, ds.pdf, Ng, pdf_b))
         return average(dr.select(ds.pdf > 0, f * em_w * mis, 0.0), owner, n, Nd)
 
-    def final_gathering(self, scene, maps, si, seed, left=None):
-        """BSDF-sampled rays: emitter hits are direct light (MIS), other hits the global map."""
+    def final_gathering(self, scene, maps, si, seed, left=None, medium=None):
+        """BSDF-sampled rays: emitter hits are direct light (MIS), other hits the global map;
+        in media also the beam radiance estimate along the ray."""
         Nd, Ng = self.direct_samples, self.glossy_samples
         n = dr.width(si.p)
         if Ng == 0:
@@ -511,21 +644,38 @@ class PhotonMapper(mi.SamplingIntegrator):
         bs, w = sample_lobes(si.bsdf(), smooth_context(), si, rng.next_1d(), rng.next_2d(), True,
                              null)
         ok = (bs.pdf > 0) & (dr.max(w, axis=0) > 0)
-        ray = spawn_ray(si, si.to_world(bs.wo))
-        si_y, w = intersect(scene, ray, rng, ok, null, w)
+        wo = si.to_world(bs.wo)
+        ray = spawn_ray(si, wo)
+        L = dr.zeros(mi.Spectrum, dr.width(ok))
+        medium_y = None
+        if self._media:
+            medium = after_surface(si, wo, dr.gather(mi.MediumPtr, medium, owner))
+            channel = sample_channel(rng.next_1d(), self._media.spectral)
+            # One free flight: a real collision before the hit takes the volume estimate
+            # there (weight Tr/p, photonmapper_media.point_radiance), the others reach the
+            # hit with the weight of the way (tracing/media.py walk_to_event).
+            ev = walk_to_event(scene, ray, medium, rng.pcg, channel, ok, self._media, null)
+            lim = None if left is None else dr.opaque(mi.UInt32, max(left - 1, 0))
+            L = w * ev.weight * point_radiance(maps.get("volume_map"), ev.mei,
+                                               ok & ev.scattered, lim)
+            ok &= ~ev.scattered
+            si_y, w, medium_y = ev.si, w * ev.weight, ev.medium
+        else:
+            si_y, w = intersect(scene, ray, rng, ok, null, w)
         ds = mi.DirectionSample3f(scene, si_y, si)
         pdf_e = scene.pdf_emitter_direction(si, ds, ok)
         mis = mis_power(Ng, bs.pdf, Nd, pdf_e)
-        L = dr.select(ok, w * si_y.emitter(scene).eval(si_y, ok) * mis, 0.0)
+        L += dr.select(ok, w * si_y.emitter(scene).eval(si_y, ok) * mis, 0.0)
         # The gather ray is one segment: the light path at its hit may have left - 1.
         L += w * self.gather(scene, maps, si_y, ray, ok & si_y.is_valid(), rng,
-                             None if left is None else left - 1)
+                             None if left is None else left - 1, medium_y)
         return average(L, owner, n, Ng)
 
-    def gather(self, scene, maps, si, ray, active, rng, left=None):
+    def gather(self, scene, maps, si, ray, active, rng, left=None, medium=None):
         """Outgoing radiance at final-gather hits ``si``: global map, through delta chains.
 
         ``left``: segments a light path may have from the hits (None: unlimited).
+        ``medium``: scenes with media, the medium on the gather ray's side of the hits.
         """
         n = dr.width(si.p)
         if left is not None and left < 1:
@@ -536,7 +686,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         out = self.gather_estimate(maps, si, flags, active & mi.has_flag(flags, mi.BSDFFlags.Smooth),
                                    photon_depth=left)
         null = maps["lobes"].null
-        delta = active & (has_delta_scatter(flags) if null else
+        delta = active & (has_delta_scatter(flags) if null or self._media else
                           mi.has_flag(flags, mi.BSDFFlags.Delta))
         chain = self.max_specular_depth - 1 if left is None else \
             min(self.max_specular_depth - 1, left - 1)
@@ -545,7 +695,11 @@ class PhotonMapper(mi.SamplingIntegrator):
         # Delta lobes at the first hit: follow the chain (compacted) and add what it finds.
         bs, w = sample_lobes(bsdf, delta_context(), si, rng.next_1d(), rng.next_2d(), delta, null)
         alive = delta & (bs.pdf > 0) & (dr.max(w, axis=0) > 0)
-        next_ray = spawn_ray(si, si.to_world(bs.wo))
+        wo = si.to_world(bs.wo)
+        next_ray = spawn_ray(si, wo)
+        if self._media:
+            medium = after_surface(si, wo, medium)
+            dr.eval(medium)
         dr.eval(out, alive, w, next_ray, rng.pcg.state)
         idx = dr.compress(alive)
         if dr.width(idx) == 0:
@@ -558,14 +712,20 @@ class PhotonMapper(mi.SamplingIntegrator):
             if count_emission:
                 add_at(out, beta * si_d.emitter(scene).eval(si_d), lanes)
 
-        def smooth(depth, si_d, beta, lanes):
+        def smooth(depth, si_d, beta, lanes, medium_d):
             flags_d = si_d.bsdf().flags()
             limit = None if left is None else left - (depth + 1)
             add_at(out, beta * self.gather_estimate(maps, si_d, flags_d, True, limit), lanes)
 
+        def in_medium(depth, value, lanes):
+            add_at(out, value, lanes)
+
         g = lambda x: dr.gather(type(x), x, idx)
         self.walk_delta_chain(scene, g(next_ray), g(w), idx, rng.take(idx), emitted, smooth,
-                              max_depth=chain)
+                              max_depth=chain, medium=g(medium) if self._media else None,
+                              on_volume=in_medium, maps=maps,
+                              volume_limit=None if left is None else
+                              (lambda depth: left - (depth + 1)))
         dr.eval(out)
         return out
 

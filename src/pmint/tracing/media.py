@@ -244,24 +244,32 @@ def walk_to_event(scene: mi.Scene, ray: mi.Ray3f, medium, pcg: mi.PCG32, channel
         si = dr.select(go, si_i, si)
         mei = dr.select(sc, mei_i, mei)
         scattered |= sc
-        surf = go & ~sc & si_i.is_valid()
         # Pass through null components (``null`` boundaries of media: T = 1, always passed).
-        bsdf = si_i.bsdf(ray)
-        can = (surf & has_null(bsdf.flags()) & (i < MEDIUM_MAX_PASSES)) if null else \
-            mi.Bool(False)
-        T, P = _null_probability(bsdf, si_i, can)
-        passing = can & (pcg.next_float32() < P)
-        w = dr.select(passing, w * T / dr.maximum(P, 1e-30),
-                      dr.select(can, w / dr.maximum(1.0 - P, 1e-30), w))
-        new_medium = after_surface(si_i, ray.d, medium)
-        medium = dr.select(passing, new_medium, medium)
-        ray = dr.select(passing, mi.Ray3f(offset_origin(si_i.p, si_i.n, ray.d), ray.d,
-                                          dr.largest(mi.Float), ray.time, ray.wavelengths), ray)
-        go = passing & (dr.max(w, axis=0) > 0)
+        go, w, medium, ray = _null_pass(si_i, ray, medium, w, go & ~sc & si_i.is_valid(), pcg,
+                                        null and i < MEDIUM_MAX_PASSES)
         dr.eval(si, mei, scattered, w, medium, ray, go, pcg.state)
         if not dr.any(go):
             break
     return MediumEvent(si, mei, scattered, w, medium)
+
+
+def _null_pass(si, ray, medium, w, surf, pcg: mi.PCG32, null: bool):
+    """At surfaces ``surf`` (hit by ``ray``), pass a null component with probability
+    P = mean(T), weight T/P, or stop there with weight 1/(1 - P) (as
+    tracing/transport.intersect_past_null; a ``null`` BSDF: P = 1). Returns (passing, w,
+    medium, ray): the lanes that go on (weight > 0), in the medium behind the surface."""
+    if not null:
+        return dr.zeros(mi.Bool, dr.width(surf)), w, medium, ray
+    bsdf = si.bsdf(ray)
+    can = surf & has_null(bsdf.flags())
+    T, P = _null_probability(bsdf, si, can)
+    passing = can & (pcg.next_float32() < P)
+    w = dr.select(passing, w * T / dr.maximum(P, 1e-30),
+                  dr.select(can, w / dr.maximum(1.0 - P, 1e-30), w))
+    medium = dr.select(passing, after_surface(si, ray.d, medium), medium)
+    ray = dr.select(passing, mi.Ray3f(offset_origin(si.p, si.n, ray.d), ray.d,
+                                      dr.largest(mi.Float), ray.time, ray.wavelengths), ray)
+    return passing & (dr.max(w, axis=0) > 0), w, medium, ray
 
 
 def transmittance(scene: mi.Scene, origin, d, dist, medium, pcg: mi.PCG32, channel, active,
@@ -357,3 +365,39 @@ def sample_emitter_medium(scene: mi.Scene, it: mi.Interaction3f, si: mi.SurfaceI
     left = dr.select(far, dr.inf, dr.maximum(dist * (1.0 - 1e-5) - surface_offset(ds.p), 0.0))
     tr = transmittance(scene, o, d, left, med, pcg, channel, ok, media, null)
     return ds, dr.select(ok, w * tr, 0.0)
+
+
+def march(scene: mi.Scene, ray: mi.Ray3f, medium, pcg: mi.PCG32, channel, active,
+          media: SceneMedia, null: bool, on_segment=None):
+    """Follow ``ray`` (travelling in ``medium``) to the first surface it does not step over,
+    *without* sampling collisions: the estimate is taken along the ray instead (the beam
+    radiance estimate of ``photonmapper``, integrators/photonmapper_media.py).
+
+    Every medium segment calls ``on_segment(o, d, t, medium, weight, lanes)`` (``t`` its
+    length, inf where the ray leaves the scene; ``weight`` the transmittance so far) before
+    the segment's transmittance multiplies the weight (exact in homogeneous media, ratio
+    tracking in heterogeneous ones). Null components are passed as in :func:`walk_to_event`.
+    Returns (si, weight, medium): the surface reached (invalid: none), the weight of the
+    way there, and the medium on the ray's side of it."""
+    active = mi.Bool(active)
+    n = dr.width(active) if dr.width(active) > 1 else dr.width(ray.o)
+    w = dr.full(mi.Spectrum, 1.0, n)
+    ray = mi.Ray3f(ray.o, ray.d, ray.maxt, ray.time, ray.wavelengths)
+    medium = mi.MediumPtr(medium)
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    go = mi.Bool(active)
+    for i in range(MEDIUM_MAX_PASSES + 1):
+        si_i = scene.ray_intersect(ray, go)
+        in_medium = go & (medium != None)   # noqa: E711
+        t = dr.select(si_i.is_valid(), si_i.t, dr.inf)
+        if on_segment is not None:
+            on_segment(ray.o, ray.d, t, medium, w, in_medium)
+        tr = _segment_transmittance(medium, ray, t, pcg, channel, in_medium, media.heterogeneous)
+        w = dr.select(in_medium, w * tr, w)
+        si = dr.select(go, si_i, si)
+        go, w, medium, ray = _null_pass(si_i, ray, medium, w, go & si_i.is_valid(), pcg,
+                                        null and i < MEDIUM_MAX_PASSES)
+        dr.eval(si, w, medium, ray, go, pcg.state)
+        if not dr.any(go):
+            break
+    return si, w, medium
