@@ -12,7 +12,8 @@ Run:  python bench/bench_media.py [--baseline REV] [--rounds 3] [--seconds 10]
    median iteration time of each, their ratio, and the kernel launches per iteration
    (Dr.Jit's kernel history): the same count and a ratio near 1 say the media code is left
    out. Without ``--baseline`` only this checkout is timed.
-2. **Media at equal time**: ``volpath``, ``sppm`` and ``ppm`` on the media scenes for
+   The same for one ``photonmapper`` render (its maps and one camera sample per pixel).
+2. **Media at equal time**: ``volpath``, ``photonmapper``, ``sppm`` and ``ppm`` on the media scenes for
    ``--seconds`` each (``pmint.compare.compare``, its CSV and plots under
    ``out/bench_media/``), RMSE against the scene's volpath reference; the ratio is
    volpath's RMSE over the integrator's (above 1: it wins).
@@ -30,13 +31,22 @@ import tempfile
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-#: The child that times one sppm iteration; argv: scene file, rounds of iterations.
+#: The child that times one sppm iteration or one photonmapper render (maps + 1 spp);
+#: argv: scene file, integrator.
 CHILD = r"""
 import sys, time, json
 import pmint, drjit as dr, mitsuba as mi
 mi.set_variant("llvm_ad_rgb")
 scene = mi.load_file(sys.argv[1], res=128, integrator="path")
 def once():
+    if sys.argv[2] == "photonmapper":
+        out = []
+        for s in range(2):
+            integ = mi.load_dict({"type": "photonmapper"})
+            dr.sync_thread(); t = time.time()
+            mi.render(scene, integrator=integ, spp=1, seed=s); dr.sync_thread()
+            out.append(time.time() - t)
+        return out
     integ = mi.load_dict({"type": "sppm", "photon_count": 250000, "iterations": 4})
     mi.render(scene, integrator=integ); dr.sync_thread()
     return integ.stats["iteration_times_s"]
@@ -49,15 +59,18 @@ print(json.dumps({"median_s": sorted(times)[len(times) // 2], "launches_per_it":
 """
 
 
-def _time_child(src: str, scene: str) -> dict:
+def _time_child(src: str, scene: str, integrator: str) -> dict:
     env = dict(os.environ, PYTHONPATH=src, PMINT_NO_PROGRESS="1")
-    out = subprocess.run([sys.executable, "-c", CHILD, scene], env=env, capture_output=True,
+    out = subprocess.run([sys.executable, "-c", CHILD, scene, integrator], env=env,
+                         capture_output=True,
                          text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def surface_only(scenes, baseline: str, rounds: int) -> None:
-    print("\n## Surface-only scenes: one sppm iteration (250 K photon paths, 128²)")
+def surface_only(scenes, baseline: str, rounds: int, integrator: str = "sppm") -> None:
+    what = ("one sppm iteration (250 K photon paths, 128²)" if integrator == "sppm" else
+            "one photonmapper render at its defaults (maps and 1 spp, 128²)")
+    print(f"\n## Surface-only scenes: {what}")
     trees = {"this checkout": os.path.join(ROOT, "src")}
     tmp = None
     if baseline:
@@ -73,7 +86,7 @@ def surface_only(scenes, baseline: str, rounds: int) -> None:
             res = {k: [] for k in trees}
             for _ in range(rounds):
                 for k, src in trees.items():
-                    res[k].append(_time_child(src, scene))
+                    res[k].append(_time_child(src, scene, integrator))
             med = {k: statistics.median(r["median_s"] for r in v) for k, v in res.items()}
             launches = {k: v[0]["launches_per_it"] for k, v in res.items()}
             keys = list(trees)
@@ -96,7 +109,7 @@ def media_equal_time(scenes, seconds: float) -> None:
     print("| scene | integrator | spp / iterations | RMSE | volpath RMSE / RMSE |")
     print("|---|---|---|---|---|")
     for name in scenes:
-        rows = compare(name, ["volpath", "sppm", "ppm"], times=[seconds],
+        rows = compare(name, ["volpath", "photonmapper", "sppm", "ppm"], times=[seconds],
                        out_dir=os.path.join(ROOT, "out", "bench_media", name), verbose=False)
         base = next(float(r["rmse"]) for r in rows if r["integrator"] == "volpath")
         for r in rows:
@@ -115,7 +128,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     print(f"# bench_media  ({platform.node()}, {os.cpu_count()} CPUs, load "
           f"{os.getloadavg()[0]:.2f})")
-    surface_only([s for s in args.surface_scenes.split(",") if s], args.baseline, args.rounds)
+    for integrator in ("sppm", "photonmapper"):
+        surface_only([s for s in args.surface_scenes.split(",") if s], args.baseline, args.rounds,
+                     integrator)
     if not args.skip_media:
         media_equal_time([s for s in args.media_scenes.split(",") if s], args.seconds)
     return 0

@@ -1,15 +1,16 @@
-"""The README's volumetric-caustic picture: volpath and sppm at equal wall time, side by side.
+"""The README's volumetric-caustic picture: volpath, photonmapper and sppm at equal wall time, side by side.
 
     nice -n 19 .venv/bin/python tools/make_media_picture.py                  # from the repository root
     nice -n 19 .venv/bin/python tools/make_media_picture.py --seconds 60 --res 128 --out docs/images/volumetric-caustic.png
 
-Renders ``scenes/volumetric-caustic.xml`` with Mitsuba's ``volpath`` and pmint's ``sppm`` for
-the same wall time each, with :mod:`pmint.compare`'s renderer (kernels warmed up first and
-their compile time subtracted; volpath's spp calibrated by short timed renders, sppm stopping
-on its ``timeout``), tonemaps both alike (exposure, sRGB, clipped) and writes them side by side
+Renders ``scenes/volumetric-caustic.xml`` with Mitsuba's ``volpath`` and pmint's
+``photonmapper`` and ``sppm`` (``--integrators``) for the same wall time each, with
+:mod:`pmint.compare`'s renderer (kernels warmed up first and their compile time subtracted;
+volpath's and photonmapper's spp calibrated by short timed renders, sppm stopping on its
+``timeout``), tonemaps them alike (exposure, sRGB, clipped) and writes them side by side
 with labels. Prints what each render did (spp or iterations, seconds, mean of the cone below
-the sphere and of the floor caustic) for the caption. Takes about 2 x ``--seconds`` plus a
-minute of kernel compilation and calibration.
+the sphere and of the floor caustic) for the caption. Takes about 3 x ``--seconds`` plus a
+few minutes of kernel compilation and calibration.
 """
 from __future__ import annotations
 
@@ -28,6 +29,8 @@ REGIONS128 = {"cone": (60, 68, 78, 100), "floor": (56, 72, 112, 122)}
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="wall time per image (default 60)")
+    ap.add_argument("--integrators", default="volpath,photonmapper,sppm",
+                    help="comma-separated plugins, one panel each (default volpath,photonmapper,sppm)")
     ap.add_argument("--res", type=int, default=128, help="width = height (default 128)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--exposure", type=float, default=4.0,
@@ -50,14 +53,15 @@ def main(argv=None) -> int:
     s = a.res / 128
     regions = {k: tuple(int(v * s) for v in r) for k, r in REGIONS128.items()}
     panels = []
-    for name in ("volpath", "sppm"):
+    names = [n for n in a.integrators.split(",") if n]
+    for name in names:
         img, n, wall, compile_s, _ = _Renderer(mi, scene, name, {"max_depth": 64}, a.seed).render(
             "time", a.seconds, a.seed, 1 << 16)
         img = img[..., :3]
         if not np.isfinite(img).all():
             print(f"warning: {name}: {int((~np.isfinite(img)).sum())} non-finite values", file=sys.stderr)
         means = {k: float(img[y0:y1, x0:x1].mean()) for k, (x0, x1, y0, y1) in regions.items()}
-        unit = "spp" if name == "volpath" else "iterations"
+        unit = "iterations" if name in ("sppm", "ppm") else "spp"
         print(f"{name}: {n} {unit}, {wall:.1f} s (+{compile_s:.1f} s compile), "
               + ", ".join(f"{k} mean {v:.4f}" for k, v in means.items()), flush=True)
         panels.append((f"{name}: {wall:.0f} s, {n} {unit}", img))
@@ -65,7 +69,9 @@ def main(argv=None) -> int:
     scale = a.scale or max(1, round(256 / a.res))
     h, w = a.res * scale, a.res * scale
     dpi = 100
-    fig, axes = plt.subplots(1, 2, figsize=(2 * w / dpi, (h + 28) / dpi), dpi=dpi)
+    fig, axes = plt.subplots(1, len(panels), figsize=(len(panels) * w / dpi, (h + 28) / dpi),
+                             dpi=dpi, squeeze=False)
+    axes = axes[0]
     fig.subplots_adjust(left=0, right=1, bottom=0, top=h / (h + 28), wspace=0.0)
     for ax, (title, img) in zip(axes, panels):
         t = _srgb(a.exposure * img)
