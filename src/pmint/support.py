@@ -108,7 +108,7 @@ def check_media(scene: mi.Scene, sensor, integrator: str) -> None:
     camera paths would travel in it, and the photons that carry the light never enter it."""
     if integrator in MEDIA_INTEGRATORS:
         m = sensor.get_medium() if sensor is not None else None
-        if m is not None:
+        if m is not None and len(scene.emitters()) > 0:   # (no emitter: nothing to miss)
             refs = {id(em.get_medium()) for em in scene.emitters()}
             for shape, _, _ in scene_shapes(scene):
                 refs |= {id(shape.interior_medium()), id(shape.exterior_medium())}
