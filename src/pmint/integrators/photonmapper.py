@@ -176,10 +176,11 @@ class PhotonMapper(mi.SamplingIntegrator):
     **Participating media** (homogeneous and heterogeneous media, any phase function,
     media bounded by ``null`` or dielectric surfaces, a sensor inside a medium): photons
     sample free flights and scatter in media (tracing/photons.py); the volume photons form
-    a third map, and the radiance scattered in media towards camera rays, delta chains and
-    final-gather rays is the beam radiance estimate of Jarosz, Zwicker & Jensen 2008
-    (photonmapper_media.py): every volume photon's sphere the ray crosses, weighted by the
-    transmittance to it and the phase function. Surfaces seen through a medium take its
+    a third map, and the radiance scattered in media towards camera rays and delta chains is
+    the beam radiance estimate of Jarosz, Zwicker & Jensen 2008 (photonmapper_media.py):
+    every volume photon's sphere the ray crosses, weighted by the transmittance to it and
+    the phase function. Final-gather rays take one free flight each and, where it collides,
+    the point estimate of the same spheres. Surfaces seen through a medium take its
     transmittance, their direct light emitter sampling through media.
 
     .. tabs::
@@ -634,7 +635,8 @@ class PhotonMapper(mi.SamplingIntegrator):
 
     def final_gathering(self, scene, maps, si, seed, left=None, medium=None):
         """BSDF-sampled rays: emitter hits are direct light (MIS), other hits the global map;
-        in media also the beam radiance estimate along the ray."""
+        in media a free-flight collision before the hit takes the volume map's point
+        estimate instead."""
         Nd, Ng = self.direct_samples, self.glossy_samples
         n = dr.width(si.p)
         if Ng == 0:

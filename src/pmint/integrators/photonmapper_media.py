@@ -17,12 +17,15 @@ and Φ_i its scattered flux (the volume photons carry Φ σ_s Tr/p, tracing/phot
 Σ Φ_i K / r_i² estimates the source term σ_s ∫ f_p L dω integrated across the beam; no
 σ_s at the query). The estimate is consistent as photons grow in number and radii shrink.
 
-Where it is used (photonmapper.py): on every camera segment (through delta chains) and on
-every final-gather ray, so that light scattered in a medium towards a surface vertex is
-gathered there (the gather ray's surface hit adds Tr times the global map's estimate, the
-medium along it the beam estimate). Surface vertices reached through a medium take the
-transmittance of the way (exact in homogeneous media, ratio tracking in heterogeneous ones,
-tracing/media.py ``march``), their direct light emitter sampling through media.
+Where it is used (photonmapper.py): on every camera segment, through delta chains (also
+the delta chains of final-gather hits). A final-gather ray takes one free flight instead
+(tracing/media.py ``walk_to_event``): where it collides before its hit, the point estimate
+of the same spheres (:func:`point_radiance`, weight Tr/p) is the light scattered towards
+the surface vertex; otherwise its hit adds the global map's estimate with the weight of the
+way. A beam query per gather ray measured 20 times the cost (14 of 19 s at 64 x 64 on the
+fog box). Surface vertices reached through a medium take the transmittance of the way
+(exact in homogeneous media, ratio tracking in heterogeneous ones, tracing/media.py
+``march``), their direct light emitter sampling through media.
 
 Transmittance to a photon: exact exp(-σ_t t) in homogeneous media; in heterogeneous media
 ratio tracking from the segment's origin to t_i per photon (Novák et al. 2014), an
@@ -42,8 +45,9 @@ from ..search.beams import BeamGrid
 from ..search.grid import HashGrid
 from ..tracing.media import free_flight, phase_context, sample_emitter_medium
 
-#: Ratio-tracking steps towards one photon at most (a photon farther than this many
-#: majorant mean free paths gets the product so far: the neglected factor is < e^-64).
+#: Ratio-tracking steps (tentative collisions) towards one photon at most: a photon farther
+#: gets the product so far, which overestimates Tr where the rest of the way is denser than
+#: empty; 64 majorant mean free paths (a symbolic loop needs a bound on divergent lanes).
 MAX_RATIO_STEPS = 64
 #: Photons whose k-NN distance sizes the grid of the radius search.
 PILOT_QUERIES = 4096
@@ -65,10 +69,9 @@ def build_volume_map(pv, k: int, r_max: float) -> VolumeMap | None:
         return None
     n = len(pv)
     kk = max(k, 1)
-    # The grid's cell from a pilot: the median k-NN distance of up to PILOT_QUERIES photons
-    # (a bounding-box density misjudges photons that fill a room and the fog outside it).
-    P = np.asarray(pv.position.numpy()).reshape(3, -1)
-    ext = float(np.max(P.max(axis=1) - P.min(axis=1)))
+    # A pilot of up to PILOT_QUERIES photons gives the first search radius (1.5 x the lower
+    # quartile of their k-NN distances; a bounding-box density misjudges photons that fill a
+    # room and the unbounded fog outside it). The photons go into grid order once.
     grid = HashGrid(pv.position, 2.0 * r_max, table_size=n, index=False)
     pv = pv.in_grid_order(grid)
     step = max(1, n // PILOT_QUERIES)
