@@ -39,7 +39,7 @@ import mitsuba as mi
 
 from ..scene_info import scene_shapes
 from .rays import offset_origin, surface_offset
-from .transport import NULL_MAX_PASSES, _null_probability, has_null
+from .transport import NULL_MAX_PASSES, has_null, null_step
 
 #: Surfaces (null passes and medium boundaries) one ray segment of a walk steps over at most.
 MEDIUM_MAX_PASSES = NULL_MAX_PASSES
@@ -261,11 +261,7 @@ def _null_pass(si, ray, medium, w, surf, pcg: mi.PCG32, null: bool):
     if not null:
         return dr.zeros(mi.Bool, dr.width(surf)), w, medium, ray
     bsdf = si.bsdf(ray)
-    can = surf & has_null(bsdf.flags())
-    T, P = _null_probability(bsdf, si, can)
-    passing = can & (pcg.next_float32() < P)
-    w = dr.select(passing, w * T / dr.maximum(P, 1e-30),
-                  dr.select(can, w / dr.maximum(1.0 - P, 1e-30), w))
+    passing, w = null_step(bsdf, si, surf & has_null(bsdf.flags()), pcg.next_float32(), w)
     medium = dr.select(passing, after_surface(si, ray.d, medium), medium)
     ray = dr.select(passing, mi.Ray3f(offset_origin(si.p, si.n, ray.d), ray.d,
                                       dr.largest(mi.Float), ray.time, ray.wavelengths), ray)

@@ -99,6 +99,18 @@ def _null_probability(bsdf, si, active):
     return T, dr.select(active, P, 0.0)
 
 
+def null_step(bsdf, si, at_null, u, w):
+    """At surfaces ``at_null`` (with a null component): pass it with probability
+    P = mean(T), weight T/P, or stop there with weight 1/(1 - P). Returns (passing, w).
+    ``u``: one uniform number per lane. Shared by every walk that steps over null
+    components (:func:`intersect_past_null`, tracing/media.py)."""
+    T, P = _null_probability(bsdf, si, at_null)
+    passing = at_null & (u < P)
+    w = dr.select(passing, w * T / dr.maximum(P, 1e-30),
+                  dr.select(at_null, w / dr.maximum(1.0 - P, 1e-30), w))
+    return passing, w
+
+
 def intersect_past_null(scene: mi.Scene, ray: mi.Ray3f, rng, active=True):
     """(si, weight): the first surface along ``ray`` at which the ray does not pass through a
     null component (see above), and the weight of the passes (T/P each, 1/(1-P) where the
@@ -112,11 +124,7 @@ def intersect_past_null(scene: mi.Scene, ray: mi.Ray3f, rng, active=True):
     dr.eval(si, w, check)
     for _ in range(NULL_MAX_PASSES):
         bsdf = si.bsdf(ray)
-        null = check & has_null(bsdf.flags())
-        T, P = _null_probability(bsdf, si, null)
-        go = null & (rng.next_1d() < P)
-        w = dr.select(go, w * T / dr.maximum(P, 1e-30),
-                      dr.select(null, w / dr.maximum(1.0 - P, 1e-30), w))
+        go, w = null_step(bsdf, si, check & has_null(bsdf.flags()), rng.next_1d(), w)
         ray = dr.select(go, spawn_ray(si, ray.d), ray)
         si = dr.select(go, scene.ray_intersect(ray, go), si)
         check = go & si.is_valid()
