@@ -26,3 +26,14 @@ def concat(arrays: list):
         at += w
     dr.eval(out)
     return out
+
+
+def channel_mean(s) -> mi.Float:
+    """The mean over colour channels, per lane, written out: Dr.Jit's ``dr.mean(s, axis=0)``
+    bakes the lane count into the kernel as a literal (measured, drjit 1.5), so every
+    wavefront or batch size compiled a kernel of its own."""
+    c = dr.size_v(mi.Spectrum)
+    out = s[0]
+    for i in range(1, c):
+        out = out + s[i]
+    return out / c

@@ -27,12 +27,13 @@ from ..search.grid import HashGrid
 from ..support import check_scene
 from ..tracing.media import (after_surface, march, sample_channel, sample_emitter_medium,
                              scene_media, sensor_medium, SceneMedia, walk_to_event)
+from ..tracing.chains import walk_delta_chain
 from ..tracing.photons import trace_photons
 from ..tracing.rays import sample_emitter_visible, spawn_ray
 from ..tracing.transport import (has_delta_scatter, has_null, has_smooth_transmission,
                                  intersect, sample_lobes, scene_lobes,
                                  SceneLobes)
-from .common import (RNG, Film, accumulator, add_at, begin_render, compact, mis_power,
+from .common import (RNG, Film, accumulator, add_at, begin_render, mis_power,
                      plain_seed, seed_hash)
 from .photonmapper_media import (beam_radiance, build_volume_map, point_radiance,
                                  single_scattering)
@@ -383,7 +384,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         rng = RNG(n, seed_hash(seed, index, 0x5B))
         w = dr.opaque(mi.Float, 1.0 / self.emission_samples)
 
-        def emitted(depth, si, beta, lanes):
+        def emitted(depth, si, beta, lanes, active):
             if depth > 0 or not self.hide_emitters:
                 add_at(E, beta * si.emitter(scene).eval(si) * w, lanes)
 
@@ -403,7 +404,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         # Walk depth d reaches its vertex with d + 1 segments from the camera.
         w_e = dr.opaque(mi.Float, 1.0 / self.emission_samples)
 
-        def emitted(depth, si, beta, lanes):
+        def emitted(depth, si, beta, lanes, active):
             # Emission seen directly or through delta lobes (E S* L paths), one of
             # emission_samples rays for it.
             if depth > 0 or not self.hide_emitters:
@@ -431,67 +432,31 @@ class PhotonMapper(mi.SamplingIntegrator):
     def walk_delta_chain(self, scene, ray, beta, lanes, rng, on_hit, on_smooth, si=None,
                          max_depth=None, medium=None, on_volume=None, maps=None,
                          volume_limit=None, single=False):
-        """Follow rays through delta lobes (f_r,S: recursion), up to max_specular_depth.
+        """Follow rays through delta lobes (f_r,S: recursion), up to max_specular_depth:
+        :func:`pmint.tracing.chains.walk_delta_chain`, shading every non-delta vertex and
+        following its delta lobe too (Jensen's split of f_r).
 
-        At every vertex ``on_hit(depth, si, beta, lanes)`` sees the hit (valid or not);
-        at non-delta vertices ``on_smooth(depth, si, beta, lanes, medium)`` gets a compact
-        batch (``on_smooth`` None: nothing is batched; ``medium`` None without media).
-        The wavefront is compacted at every bounce, so the few lanes that continue
-        through glass and mirrors cost only themselves. ``si``: the first hit, if known.
+        ``on_hit(depth, si, beta, lanes, active)`` sees every vertex; ``on_smooth(depth, si,
+        beta, lanes, medium)`` gets compact batches of the non-delta ones (None: nothing is
+        batched). ``si``: the first hit, if known.
 
         Scenes with media: the rays travel in ``medium`` (per lane) and every segment takes
-        the transmittance of its media; ``on_volume(depth, value, lanes)`` receives β times
-        the beam radiance estimate of each segment (``maps``' volume map; photons of at
-        most ``volume_limit(depth)`` segments, None: any); ``single``: single scattering
-        by emitter sampling instead of the depth-1 photons (``volume_direct``).
+        the transmittance of its media (:meth:`march`); ``on_volume(depth, value, lanes)``
+        receives β times the beam radiance estimate of each segment (``maps``' volume map;
+        photons of at most ``volume_limit(depth)`` segments, None: any); ``single``: single
+        scattering by emitter sampling instead of the depth-1 photons (``volume_direct``).
         """
-        ctx_delta = delta_context()
-        null = self._lobes.null   # static: null components are stepped over, not vertices
-        media = self._media       # static: media are stepped through
-        max_depth = self.max_specular_depth if max_depth is None else max_depth
-        channel = sample_channel(rng.next_1d(), media.spectral) if media else None
-        for depth in range(max_depth + 1):
-            if si is None or depth > 0:
-                if media:
-                    si, beta, medium = self.march(scene, maps, ray, medium, beta, lanes, rng,
-                                                  channel, on_volume, depth, volume_limit,
-                                                  single=single)
-                else:
-                    si, beta = intersect(scene, ray, rng, True, null, beta)
-            on_hit(depth, si, beta, lanes)
-            valid = si.is_valid()
-            bsdf = si.bsdf(ray)
-            flags = bsdf.flags()
-            smooth = valid & mi.has_flag(flags, mi.BSDFFlags.Smooth)
-            delta = valid & (has_delta_scatter(flags) if null or media else
-                             mi.has_flag(flags, mi.BSDFFlags.Delta))
-            dr.eval(si, smooth, delta)
-            idx, keep_w = compact(smooth) if on_smooth is not None else (mi.UInt32(), None)
-            if dr.width(idx):
-                batch = (dr.gather(mi.SurfaceInteraction3f, si, idx),
-                         dr.gather(mi.Spectrum, beta, idx) * keep_w, dr.gather(mi.UInt32, lanes, idx),
-                         dr.gather(mi.MediumPtr, medium, idx) if media else None)
-                dr.eval(batch)  # padded or not, the kernels that follow read the same inputs
-                on_smooth(depth, *batch)
-            if depth == max_depth:
-                break
-            bs, w = sample_lobes(bsdf, ctx_delta, si, rng.next_1d(), rng.next_2d(), delta, null)
-            beta = beta * w
-            alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
-            wo = si.to_world(bs.wo)
-            ray = spawn_ray(si, wo)
-            if media:   # leaving a medium boundary: the medium of the side the ray goes to
-                medium = after_surface(si, wo, medium)
-                dr.eval(medium)
-            dr.eval(alive, beta, ray, rng.pcg.state)
-            keep, keep_w = compact(alive)
-            if dr.width(keep) == 0:
-                break
-            g = lambda x: dr.gather(type(x), x, keep)
-            ray, beta, lanes, rng = g(ray), g(beta) * keep_w, g(lanes), rng.take(keep)
-            if media:
-                medium, channel = g(medium), g(channel)
-            dr.eval(ray, beta, lanes, rng.pcg.state, rng.pcg.inc)
+        segment = None
+        if self._media:
+            def segment(depth, ray, medium, beta, lanes, rng, channel):
+                si, beta, medium = self.march(scene, maps, ray, medium, beta, lanes, rng,
+                                              channel, on_volume, depth, volume_limit,
+                                              single=single)
+                return si, beta, medium, True
+        walk_delta_chain(scene, ray, beta, lanes, rng,
+                         self.max_specular_depth if max_depth is None else max_depth,
+                         on_hit=on_hit, on_smooth=on_smooth, null=self._lobes.null,
+                         media=self._media, medium=medium, segment=segment, si=si)
 
     def march(self, scene, maps, ray, medium, beta, lanes, rng, channel, on_volume=None,
               depth=0, volume_limit=None, active=True, single=False):
@@ -710,7 +675,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         count_emission = maps.get("caustic_map") is None
 
         # Chain vertex d (walk depth) lies d + 1 segments past the gather hit.
-        def emitted(depth, si_d, beta, lanes):
+        def emitted(depth, si_d, beta, lanes, active):
             if count_emission:
                 add_at(out, beta * si_d.emitter(scene).eval(si_d), lanes)
 

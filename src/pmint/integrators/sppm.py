@@ -50,7 +50,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..estimators import delta_context, photon_term, smooth_context
+from ..estimators import photon_term, smooth_context
 from ..params import Params
 from ..partial import Partial, merge_partials  # noqa: F401 (pmint.integrators.sppm.Partial)
 from ..scene_info import check_radius_precision, scene_features
@@ -58,12 +58,12 @@ from ..search.grid import HashGrid
 from ..support import check_scene
 from ..tracing import photons as _photons
 from ..tracing.emission import emitter_powers
+from ..tracing.chains import walk_delta_chain
 from ..tracing.photons import PhotonMap, trace_photons
 from ..tracing.rays import sample_emitter_visible, spawn_ray
-from ..tracing.media import after_surface, sample_channel, scene_media, sensor_medium, walk_to_event
-from ..tracing.transport import (has_delta_scatter, intersect, sample_lobes,
-                                 scene_lobes)
-from .common import RNG, Film, begin_render, iteration_count, mis_power, plain_seed, seed_hash
+from ..tracing.media import sample_channel, scene_media, sensor_medium, walk_to_event
+from ..tracing.transport import intersect, sample_lobes, scene_lobes
+from .common import RNG, Film, add_at, begin_render, iteration_count, mis_power, plain_seed, seed_hash
 from .sppm_media import auto_volume_radius, direct_media, gather_volume
 
 log = logging.getLogger("pmint")
@@ -147,7 +147,7 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
                          max_specular_depth: int, hide_emitters: bool,
                          spp: int = 1, null: bool | None = None, media=None) -> VisiblePoints:
     """``spp`` camera rays per pixel (pixel-major lanes), followed through delta lobes to a
-    non-delta vertex.
+    non-delta vertex (:func:`pmint.tracing.chains.walk_delta_chain`, ``pick``).
 
     A vertex with both lobes (e.g. ``plastic``) becomes the visible point or is passed
     through its delta lobe with probability 1/2 each (weight 2): SPPM keeps one visible
@@ -162,76 +162,61 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
     _, ray, beta, _ = film.camera_rays(seed, pass_index, spp)
     n = film.n_pixels * spp
     rng = RNG(n, seed_hash(seed, pass_index, 0x5A))
-    ctx = delta_context()
-    emitted = dr.zeros(mi.Spectrum, n)
-    active = dr.full(mi.Bool, True, n)
-    vp_si = dr.zeros(mi.SurfaceInteraction3f, n)
-    vp_beta = dr.zeros(mi.Spectrum, n)
-    vp_depth = dr.zeros(mi.UInt32, n)
-    found = dr.zeros(mi.Bool, n)
-    extra = {}   # media: the volume points' fields of VisiblePoints
+    vp = VisiblePoints(dr.zeros(mi.SurfaceInteraction3f, n), dr.zeros(mi.Spectrum, n),
+                       dr.zeros(mi.Bool, n), dr.zeros(mi.UInt32, n), dr.zeros(mi.Spectrum, n))
+    # The walk's depth d reaches its vertex with d + 1 segments: no deeper than max_depth.
+    walk_depth = max_specular_depth if max_depth == -1 else \
+        min(max_specular_depth, max_depth - 1)
+    # Opaque: every bounce after the first runs the same kernel, however deep a pass goes.
+    segments = lambda depth: dr.opaque(mi.UInt32, depth + 1)
+
+    def on_hit(depth, si, beta, lanes, active):
+        # Emission seen through the delta chain (camera→S*→emitter).
+        if depth > 0 or not hide_emitters:
+            add_at(vp.emitted, dr.select(active, beta * si.emitter(scene).eval(si, active), 0.0),
+                   lanes)
+
+    def on_smooth(depth, si, beta, lanes, medium):
+        # The visible point. (A padded batch repeats a lane with β = 0: not stored.)
+        ok = dr.max(beta, axis=0) > 0
+        fields = [(vp.si, si), (vp.beta, beta), (vp.found, mi.Bool(True)),
+                  (vp.depth, segments(depth))]
+        if media:
+            fields.append((vp.medium, medium))
+        for target, value in fields:
+            dr.scatter(target, value, lanes, ok)
+        # Now, in a kernel of its own: left lazy, the last bounce's stores would fuse with
+        # whatever comes next, a kernel that depends on where the walk ended.
+        dr.eval(*(target for target, _ in fields))
+
+    segment = None
+    channel = None
     if media:
         channel = sample_channel(rng.next_1d(), media.spectral)
-        medium = sensor_medium(film.sensor, n)
-        vp_mei = dr.zeros(mi.MediumInteraction3f, n)
-        vp_medium = dr.zeros(mi.MediumPtr, n)
-        volume = dr.zeros(mi.Bool, n)
-    for bounce in range(max_specular_depth + 1):
-        segments = bounce + 1
-        if max_depth != -1 and segments > max_depth:
-            break
-        # Opaque: every bounce after the first runs the same kernel, however deep a pass goes.
-        seg = dr.opaque(mi.UInt32, segments)
-        if media:
-            ev = walk_to_event(scene, ray, medium, rng.pcg, channel, active, media, null)
-            beta = dr.select(active, beta * ev.weight, beta)
-            si = ev.si
-            # ------------------- A real collision: a volume visible point -------------------
-            vol = active & ev.scattered
-            vp_mei = dr.select(vol, ev.mei, vp_mei)
-            vp_beta = dr.select(vol, beta, vp_beta)   # (σ_s: in the photons / in direct_media)
-            vp_depth = dr.select(vol, seg, vp_depth)
-            vp_medium = dr.select(vol, ev.medium, vp_medium)
-            volume |= vol
-            found |= vol
-            active &= ~ev.scattered
-        else:
-            si, beta = intersect(scene, ray, rng, active, null, beta)
-        # ---------------------- Emission seen through the delta chain ----------------------
-        if bounce > 0 or not hide_emitters:
-            emitted += dr.select(active, beta * si.emitter(scene).eval(si, active), 0.0)
-        active &= si.is_valid()
-        bsdf = si.bsdf(ray)
-        flags = bsdf.flags()
-        smooth = active & mi.has_flag(flags, mi.BSDFFlags.Smooth)
-        delta = active & (has_delta_scatter(flags) if null or media else
-                          mi.has_flag(flags, mi.BSDFFlags.Delta))
-        both = smooth & delta
-        stop = smooth & (~delta | (rng.next_1d() < 0.5))
-        w_both = dr.select(both, 2.0, 1.0)
-        # ---------------------- Store the visible point ----------------------
-        vp_si = dr.select(stop, si, vp_si)
-        vp_beta = dr.select(stop, beta * w_both, vp_beta)
-        vp_depth = dr.select(stop, seg, vp_depth)
-        found |= stop
-        if media:
-            vp_medium = dr.select(stop, ev.medium, vp_medium)
-        # ---------------------- Continue through the delta lobe ----------------------
-        go = delta & ~stop
-        bs, w = sample_lobes(bsdf, ctx, si, rng.next_1d(), rng.next_2d(), go, null)
-        beta = beta * w * w_both
-        active = go & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
-        wo = si.to_world(bs.wo)
-        ray = spawn_ray(si, wo)
-        if media:   # leaving a medium boundary: the medium of the side the ray goes to
-            medium = dr.select(active, after_surface(si, wo, ev.medium), medium)
-            dr.eval(medium, volume, vp_mei, vp_medium)
-        dr.eval(emitted, beta, active, ray, vp_si, vp_beta, vp_depth, found, rng.pcg)
-        if bounce == max_specular_depth or not dr.any(active):
-            break
+        vp.volume, vp.channel = dr.zeros(mi.Bool, n), channel
+        vp.mei, vp.medium = dr.zeros(mi.MediumInteraction3f, n), dr.zeros(mi.MediumPtr, n)
+
+        def segment(depth, ray, medium, beta, lanes, rng, channel):
+            ev = walk_to_event(scene, ray, medium, rng.pcg, channel, True, media, null)
+            beta = beta * ev.weight
+            # A real collision: a volume visible point (σ_s: in the photons / direct_media).
+            vol = ev.scattered
+            for target, value in ((vp.mei, ev.mei), (vp.beta, beta), (vp.found, mi.Bool(True)),
+                                  (vp.volume, mi.Bool(True)), (vp.depth, segments(depth)),
+                                  (vp.medium, ev.medium)):
+                dr.scatter(target, value, lanes, vol)
+            return ev.si, beta, ev.medium, ~vol
+
+    walk_delta_chain(scene, ray, beta, dr.arange(mi.UInt32, n), rng, walk_depth,
+                     on_hit=on_hit, on_smooth=on_smooth, pick=True, null=null, media=media,
+                     medium=sensor_medium(film.sensor, n) if media else None,
+                     channel=channel, segment=segment)
+    # Opaque: where no lane stored a point the zeros would stay literals, and kernels that
+    # read them (the photon gather's loop) would be traced for constants.
+    dr.make_opaque(vp.si, vp.beta, vp.found, vp.depth, vp.emitted)
     if media:
-        extra = dict(volume=volume, mei=vp_mei, medium=vp_medium, channel=channel)
-    return VisiblePoints(vp_si, vp_beta, found, vp_depth, emitted, **extra)
+        dr.make_opaque(vp.volume, vp.mei, vp.medium)
+    return vp
 
 
 def direct_at(scene, vp: VisiblePoints, seed: int, max_depth: int,

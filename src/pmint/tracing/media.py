@@ -38,6 +38,7 @@ import drjit as dr
 import mitsuba as mi
 
 from ..scene_info import scene_shapes
+from ..util import channel_mean  # noqa: F401 (pmint.tracing.media.channel_mean)
 from .rays import offset_origin, surface_offset
 from .transport import NULL_MAX_PASSES, has_null, null_step
 
@@ -115,16 +116,6 @@ def channel_of(s, channel) -> mi.Float:
     if dr.size_v(mi.Spectrum) == 1:
         return s[0]
     return dr.select(channel == 0, s[0], dr.select(channel == 1, s[1], s[2]))
-
-
-def channel_mean(s) -> mi.Float:
-    """The mean over colour channels, written out: ``dr.mean(s, axis=0)`` in a symbolic loop
-    baked the lane count into the kernel (one compilation per wavefront size, measured)."""
-    c = dr.size_v(mi.Spectrum)
-    out = s[0]
-    for i in range(1, c):
-        out = out + s[i]
-    return out / c
 
 
 def after_surface(si: mi.SurfaceInteraction3f, d, medium) -> mi.MediumPtr:

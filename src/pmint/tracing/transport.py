@@ -23,6 +23,7 @@ import drjit as dr
 import mitsuba as mi
 
 from ..scene_info import scene_shapes
+from ..util import channel_mean
 
 #: Non-delta transmission lobes.
 SMOOTH_TRANSMISSION = int(mi.BSDFFlags.GlossyTransmission) | int(mi.BSDFFlags.DiffuseTransmission)
@@ -95,7 +96,7 @@ def is_null_pass(bs: mi.BSDFSample3f) -> mi.Bool:
 
 def _null_probability(bsdf, si, active):
     T = bsdf.eval_null_transmission(si, active)
-    P = dr.clip(dr.mean(T, axis=0), 0.0, 1.0)
+    P = dr.clip(channel_mean(T), 0.0, 1.0)
     return T, dr.select(active, P, 0.0)
 
 

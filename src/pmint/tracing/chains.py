@@ -1,0 +1,121 @@
+"""Camera walks through delta chains: the f_r,S recursion of every camera pass (issue 13).
+
+A camera ray of the photon-density integrators is followed through delta lobes (mirrors,
+smooth glass, the delta part of ``plastic``), up to a walk depth, to the vertices where a
+density estimate or emitter sampling takes over. Two integrators walk that way and differ
+only in what a vertex with a non-delta lobe does:
+
+* ``photonmapper`` (Jensen's split of f_r, seed document, "Phase 2"): shade the vertex with
+  its f_r,D part *and* follow its delta lobe (``pick=False``);
+* ``sppm``/``ppm`` (one visible point per pixel and pass, Hachisuka et al. 2008): a vertex
+  with both lobes becomes the visible point or is passed through its delta lobe, with
+  probability 1/2 each and weight 2 (``pick=True``); a purely smooth vertex always stops.
+
+The wavefront is compacted at every bounce (``dr.compress``), so the few lanes that go on
+through glass and mirrors cost only themselves; ``lanes`` says which caller lane each
+compacted one is. Callers see the walk through callbacks:
+
+* ``on_hit(depth, si, beta, lanes, active)``: every vertex reached (``si`` valid or not;
+  ``active`` False where the segment ended before it, in a medium), e.g. emission seen
+  through the chain;
+* ``on_smooth(depth, si, beta, lanes, medium)``: a compact batch of the vertices that are
+  shaded (``pick``: that stopped there, with the pick's weight in ``beta``);
+* ``segment(depth, ray, medium, beta, lanes, rng, channel)`` (scenes with media): how a ray
+  reaches its next surface, returning ``(si, beta, medium, active)``. The photonmapper
+  marches (transmittance, beam estimates on the way); sppm takes a free flight, whose
+  collisions become volume visible points and end the walk (``active`` False).
+
+Walk depth d reaches its vertex with d + 1 segments from the camera (or from ``ray``).
+Without media and null components the kernels are those of plain ``ray_intersect`` walks.
+The random numbers each lane draws (in order: the segment's, the pick's, the lobe sample's)
+do not depend on how the wavefront is compacted: ``RNG.take`` moves each lane's stream.
+"""
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+
+from ..integrators.common import compact
+from .media import after_surface, sample_channel
+from .rays import spawn_ray
+from .transport import has_delta_scatter, intersect, sample_lobes
+
+
+def delta_flags(flags, valid, null: bool, media) -> tuple:
+    """(smooth, delta) per lane: the BSDF has a non-delta lobe / a delta lobe to follow.
+    With null components or media (static) a null component is no delta lobe: the walks
+    step over it (tracing/transport.py)."""
+    smooth = valid & mi.has_flag(flags, mi.BSDFFlags.Smooth)
+    delta = valid & (has_delta_scatter(flags) if null or media else
+                     mi.has_flag(flags, mi.BSDFFlags.Delta))
+    return smooth, delta
+
+
+def walk_delta_chain(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, max_depth: int, *,
+                     on_hit, on_smooth=None, pick: bool = False, null: bool = False,
+                     media=None, medium=None, channel=None, segment=None, si=None) -> None:
+    """Follow ``ray`` (per lane throughput ``beta``, caller lanes ``lanes``, random
+    streams ``rng``: a :class:`pmint.integrators.common.RNG`) through delta lobes for walk
+    depths 0 … ``max_depth`` (module docstring for the callbacks and ``pick``).
+
+    ``null``, ``media`` (static: the scene's null components, its SceneMedia or None):
+    null components are stepped over; with media the rays travel in ``medium`` (per lane)
+    with the colour channel ``channel`` of their free flights (None: drawn here, first),
+    and ``segment`` takes each ray to its next surface. ``si``: the first hit, if known.
+    """
+    if max_depth < 0:
+        return
+    lanes = mi.UInt32(lanes)
+    dr.make_opaque(lanes)   # a stored array at every depth (an arange would fold into gathers)
+    ctx = mi.BSDFContext(mi.TransportMode.Radiance)
+    ctx.type_mask = int(mi.BSDFFlags.Delta)
+    if media and channel is None:
+        channel = sample_channel(rng.next_1d(), media.spectral)
+    for depth in range(max_depth + 1):
+        active = True
+        if si is None or depth > 0:
+            if media:
+                si, beta, medium, active = segment(depth, ray, medium, beta, lanes, rng, channel)
+            else:
+                si, beta = intersect(scene, ray, rng, True, null, beta)
+        on_hit(depth, si, beta, lanes, active)
+        bsdf = si.bsdf(ray)
+        smooth, delta = delta_flags(bsdf.flags(), si.is_valid() & active, null, media)
+        w_pick = None
+        if pick:   # one of the two with probability 1/2 where the vertex has both lobes
+            stop = smooth & (~delta | (rng.next_1d() < 0.5))
+            w_pick = dr.select(smooth & delta, 2.0, 1.0)
+            delta = delta & ~stop
+        else:
+            stop = smooth
+        b_stop = beta if w_pick is None else beta * w_pick
+        # Opaque (evaluated, no literal fields): the batch's gathers below read the same
+        # arrays however the bounce came about (null passes or none, a pick or none), so
+        # they are one kernel, whatever depth and render iteration they run in.
+        dr.make_opaque(si, b_stop)
+        dr.eval(stop, delta)
+        idx, keep_w = compact(stop) if on_smooth is not None else (mi.UInt32(), None)
+        if dr.width(idx):
+            g = lambda x: dr.gather(type(x), x, idx)
+            batch = (g(si), g(b_stop) * keep_w, g(lanes), g(medium) if media else None)
+            dr.eval(batch)  # padded or not, the kernels that follow read the same inputs
+            on_smooth(depth, *batch)
+        if depth == max_depth:
+            break
+        bs, w = sample_lobes(bsdf, ctx, si, rng.next_1d(), rng.next_2d(), delta, null)
+        beta = beta * w if w_pick is None else beta * w * w_pick
+        alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
+        wo = si.to_world(bs.wo)
+        ray = spawn_ray(si, wo)
+        if media:   # leaving a medium boundary: the medium of the side the ray goes to
+            medium = after_surface(si, wo, medium)
+            dr.eval(medium)
+        dr.eval(alive, beta, ray, rng.pcg.state)
+        keep, keep_w = compact(alive)
+        if dr.width(keep) == 0:
+            break
+        g = lambda x: dr.gather(type(x), x, keep)
+        ray, beta, lanes, rng = g(ray), g(beta) * keep_w, g(lanes), rng.take(keep)
+        if media:
+            medium, channel = g(medium), g(channel)
+        dr.eval(ray, beta, lanes, rng.pcg.state, rng.pcg.inc)
