@@ -3,9 +3,9 @@
 Prints photon paths/s and rays/s of pmint's tracer, the rate of
 ``scene.ray_intersect`` (full SurfaceInteraction) and of
 ``ray_intersect_preliminary`` on as many random rays, and the ratios. Target
-(developers' brief): photon tracing at >= half of Mitsuba's raw ray-casting rate.
+(developers' brief): photon tracing at >= 80 % of Mitsuba's ray_intersect rate.
 
-    .venv/bin/python bench/bench_tracing.py [--photons 2000000] [--scene cornell-box]
+    .venv/bin/python bench/bench_tracing.py [--photons 2000000] [--scene cornell-box] [--history]
 """
 import argparse
 import pathlib
@@ -47,6 +47,8 @@ def main():
     ap.add_argument("--photons", type=int, default=2_000_000)
     ap.add_argument("--scene", default="cornell-box")
     ap.add_argument("--variant", default="llvm_ad_rgb")
+    ap.add_argument("--history", action="store_true",
+                    help="also print where a pass's time goes (Dr.Jit's kernel history)")
     a = ap.parse_args()
     mi.set_variant(a.variant)
     from pmint.tracing.photons import trace_photons
@@ -66,8 +68,41 @@ def main():
           f"({n_rays / a.photons:.2f} rays/path, {len(pm) / a.photons:.2f} records/path)")
     print(f"ray_intersect  : {n_rays / t_full / 1e6:6.2f} M rays/s (full SurfaceInteraction)")
     print(f"preliminary    : {n_rays / t_pre / 1e6:6.2f} M rays/s")
-    print(f"ratio tracing / ray_intersect      : {t_full / t_trace:.2f}  (target >= 0.5)")
+    print(f"ratio tracing / ray_intersect      : {t_full / t_trace:.2f}  (target >= 0.8)")
     print(f"ratio tracing / preliminary        : {t_pre / t_trace:.2f}")
+    if a.history:
+        kernel_breakdown(lambda: trace_photons(scene, a.photons, seed=1).position)
+
+
+def kernel_breakdown(fn, top=8):
+    """One run of ``fn`` with Dr.Jit's kernel history on (which synchronises after every
+    kernel, so the wall time is longer than above): kernels grouped by operation count
+    (a bounce's kernel has the same count at every depth), and the other launch types."""
+    from collections import defaultdict
+    dr.sync_thread()
+    dr.kernel_history()                       # clear
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        t = time.perf_counter()
+        dr.eval(fn())
+        dr.sync_thread()
+        wall = time.perf_counter() - t
+        hist = dr.kernel_history()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    groups = defaultdict(lambda: [0.0, 0, 0])
+    for k in hist:
+        key = (f"JIT, {k.get('operation_count', 0)} ops" if k["type"] == dr.KernelType.JIT
+               else str(k["type"]).split(".")[-1])
+        g = groups[key]
+        g[0] += k.get("execution_time", 0.0)
+        g[1] += 1
+        g[2] += k.get("size", 0)
+    total = sum(g[0] for g in groups.values())
+    print(f"kernel history: {wall * 1e3:.0f} ms wall, {total:.0f} ms in {len(hist)} launches, "
+          f"{wall * 1e3 - total:.0f} ms outside kernels (tracing, launches, host reads)")
+    for key, (ms, n, lanes) in sorted(groups.items(), key=lambda kv: -kv[1][0])[:top]:
+        print(f"  {key:>18}: {ms:7.1f} ms in {n:4d} launches, {lanes / 1e6:7.2f} M lanes")
 
 
 if __name__ == "__main__":

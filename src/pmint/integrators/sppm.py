@@ -176,15 +176,14 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
             add_at(vp.emitted, dr.select(active, beta * si.emitter(scene).eval(si, active), 0.0),
                    lanes)
 
-    def on_smooth(depth, si, beta, lanes, medium):
-        # The visible point. (A padded batch repeats a lane with β = 0: not stored.)
-        ok = dr.max(beta, axis=0) > 0
+    def on_smooth(depth, si, beta, lanes, medium, stop):
+        # The visible point (the whole wavefront: ``stop`` says which lanes store one).
         fields = [(vp.si, si), (vp.beta, beta), (vp.found, mi.Bool(True)),
                   (vp.depth, segments(depth))]
         if media:
             fields.append((vp.medium, medium))
         for target, value in fields:
-            dr.scatter(target, value, lanes, ok)
+            dr.scatter(target, value, lanes, stop)
         # Now, in a kernel of its own: left lazy, the last bounce's stores would fuse with
         # whatever comes next, a kernel that depends on where the walk ended.
         dr.eval(*(target for target, _ in fields))
@@ -196,19 +195,20 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
         vp.volume, vp.channel = dr.zeros(mi.Bool, n), channel
         vp.mei, vp.medium = dr.zeros(mi.MediumInteraction3f, n), dr.zeros(mi.MediumPtr, n)
 
-        def segment(depth, ray, medium, beta, lanes, rng, channel):
-            ev = walk_to_event(scene, ray, medium, rng.pcg, channel, True, media, null)
-            beta = beta * ev.weight
+        def segment(depth, ray, medium, beta, lanes, rng, channel, active):
+            ev = walk_to_event(scene, ray, medium, rng.pcg, channel, active, media, null)
+            beta = dr.select(active, beta * ev.weight, beta)
             # A real collision: a volume visible point (σ_s: in the photons / direct_media).
-            vol = ev.scattered
+            vol = active & ev.scattered
             for target, value in ((vp.mei, ev.mei), (vp.beta, beta), (vp.found, mi.Bool(True)),
                                   (vp.volume, mi.Bool(True)), (vp.depth, segments(depth)),
                                   (vp.medium, ev.medium)):
                 dr.scatter(target, value, lanes, vol)
-            return ev.si, beta, ev.medium, ~vol
+            return ev.si, beta, ev.medium, active & ~ev.scattered
 
     walk_delta_chain(scene, ray, beta, dr.arange(mi.UInt32, n), rng, walk_depth,
-                     on_hit=on_hit, on_smooth=on_smooth, pick=True, null=null, media=media,
+                     on_hit=on_hit, on_smooth=on_smooth, pick=True, compact_lanes=False,
+                     null=null, media=media,
                      medium=sensor_medium(film.sensor, n) if media else None,
                      channel=channel, segment=segment)
     # Opaque: where no lane stored a point the zeros would stay literals, and kernels that

@@ -11,17 +11,20 @@ only in what a vertex with a non-delta lobe does:
   with both lobes becomes the visible point or is passed through its delta lobe, with
   probability 1/2 each and weight 2 (``pick=True``); a purely smooth vertex always stops.
 
-The wavefront is compacted at every bounce (``dr.compress``), so the few lanes that go on
-through glass and mirrors cost only themselves; ``lanes`` says which caller lane each
-compacted one is. Callers see the walk through callbacks:
+The photonmapper's wavefront is compacted at every bounce (``dr.compress``), so the few
+lanes that go on through glass and mirrors cost only themselves in its heavy shading;
+``lanes`` says which caller lane each compacted one is. sppm's stays whole, with a mask
+(``compact_lanes`` False): it only stores a few values per vertex. Callers see the walk
+through callbacks:
 
 * ``on_hit(depth, si, beta, lanes, active)``: every vertex reached (``si`` valid or not;
-  ``active`` False where the segment ended before it, in a medium), e.g. emission seen
-  through the chain;
+  ``active`` False on lanes that no longer walk or whose segment ended in a medium), e.g.
+  emission seen through the chain;
 * ``on_smooth(depth, si, beta, lanes, medium)``: a compact batch of the vertices that are
-  shaded (``pick``: that stopped there, with the pick's weight in ``beta``);
-* ``segment(depth, ray, medium, beta, lanes, rng, channel)`` (scenes with media): how a ray
-  reaches its next surface, returning ``(si, beta, medium, active)``. The photonmapper
+  shaded (``pick``: that stopped there, with the pick's weight in ``beta``;
+  ``compact_lanes`` False: the whole wavefront and a mask);
+* ``segment(depth, ray, medium, beta, lanes, rng, channel[, mask])`` (scenes with media): how
+  a ray reaches its next surface, returning ``(si, beta, medium, active)``. The photonmapper
   marches (transmittance, beam estimates on the way); sppm takes a free flight, whose
   collisions become volume visible points and end the walk (``active`` False).
 
@@ -53,7 +56,8 @@ def delta_flags(flags, valid, null: bool, media) -> tuple:
 
 def walk_delta_chain(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, max_depth: int, *,
                      on_hit, on_smooth=None, pick: bool = False, null: bool = False,
-                     media=None, medium=None, channel=None, segment=None, si=None) -> None:
+                     media=None, medium=None, channel=None, segment=None, si=None,
+                     compact_lanes: bool = True) -> None:
     """Follow ``ray`` (per lane throughput ``beta``, caller lanes ``lanes``, random
     streams ``rng``: a :class:`pmint.integrators.common.RNG`) through delta lobes for walk
     depths 0 … ``max_depth`` (module docstring for the callbacks and ``pick``).
@@ -62,6 +66,13 @@ def walk_delta_chain(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, max_depth
     null components are stepped over; with media the rays travel in ``medium`` (per lane)
     with the colour channel ``channel`` of their free flights (None: drawn here, first),
     and ``segment`` takes each ray to its next surface. ``si``: the first hit, if known.
+
+    ``compact_lanes`` False: the wavefront stays whole, with a mask of the lanes still
+    walking (what the photonmapper's heavy shading needs is a compact batch; a caller that
+    only stores a few values per vertex pays more for compaction's host round trips than it
+    saves: sppm's camera pass at 128² was 1.1-1.2x slower compacted). Then
+    ``on_smooth(depth, si, beta, lanes, medium, mask)`` gets the whole wavefront and the
+    mask of its shaded lanes, and ``segment`` gets the mask as an eighth argument.
     """
     if max_depth < 0:
         return
@@ -71,13 +82,16 @@ def walk_delta_chain(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, max_depth
     ctx.type_mask = int(mi.BSDFFlags.Delta)
     if media and channel is None:
         channel = sample_channel(rng.next_1d(), media.spectral)
+    walking = True if compact_lanes else dr.full(mi.Bool, True, dr.width(lanes))
     for depth in range(max_depth + 1):
-        active = True
+        active = walking
         if si is None or depth > 0:
             if media:
-                si, beta, medium, active = segment(depth, ray, medium, beta, lanes, rng, channel)
+                seg = (depth, ray, medium, beta, lanes, rng, channel)
+                si, beta, medium, active = segment(*seg) if compact_lanes else \
+                    segment(*seg, walking)
             else:
-                si, beta = intersect(scene, ray, rng, True, null, beta)
+                si, beta = intersect(scene, ray, rng, walking, null, beta)
         on_hit(depth, si, beta, lanes, active)
         bsdf = si.bsdf(ray)
         smooth, delta = delta_flags(bsdf.flags(), si.is_valid() & active, null, media)
@@ -89,17 +103,19 @@ def walk_delta_chain(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, max_depth
         else:
             stop = smooth
         b_stop = beta if w_pick is None else beta * w_pick
-        # Opaque (evaluated, no literal fields): the batch's gathers below read the same
-        # arrays however the bounce came about (null passes or none, a pick or none), so
-        # they are one kernel, whatever depth and render iteration they run in.
-        dr.make_opaque(si, b_stop)
-        dr.eval(stop, delta)
-        idx, keep_w = compact(stop) if on_smooth is not None else (mi.UInt32(), None)
-        if dr.width(idx):
-            g = lambda x: dr.gather(type(x), x, idx)
-            batch = (g(si), g(b_stop) * keep_w, g(lanes), g(medium) if media else None)
-            dr.eval(batch)  # padded or not, the kernels that follow read the same inputs
-            on_smooth(depth, *batch)
+        # Opaque (evaluated, no literal fields): what on_smooth reads are the same arrays
+        # however the bounce came about (null passes or none, a pick or none), so its
+        # kernels are the same, whatever depth and render iteration they run in.
+        dr.make_opaque(si, b_stop, stop, delta)
+        if on_smooth is not None and not compact_lanes:
+            on_smooth(depth, si, b_stop, lanes, medium, stop)
+        elif on_smooth is not None:
+            idx, keep_w = compact(stop)
+            if dr.width(idx):
+                g = lambda x: dr.gather(type(x), x, idx)
+                shaded = (g(si), g(b_stop) * keep_w, g(lanes), g(medium) if media else None)
+                dr.eval(shaded)  # padded or not, the kernels that follow read the same inputs
+                on_smooth(depth, *shaded)
         if depth == max_depth:
             break
         bs, w = sample_lobes(bsdf, ctx, si, rng.next_1d(), rng.next_2d(), delta, null)
@@ -108,8 +124,14 @@ def walk_delta_chain(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, max_depth
         wo = si.to_world(bs.wo)
         ray = spawn_ray(si, wo)
         if media:   # leaving a medium boundary: the medium of the side the ray goes to
-            medium = after_surface(si, wo, medium)
+            medium = dr.select(alive, after_surface(si, wo, medium), medium)
             dr.eval(medium)
+        if not compact_lanes:
+            walking = alive
+            dr.eval(walking, beta, ray, rng.pcg.state)
+            if not dr.any(walking):
+                break
+            continue
         dr.eval(alive, beta, ray, rng.pcg.state)
         keep, keep_w = compact(alive)
         if dr.width(keep) == 0:
