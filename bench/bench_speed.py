@@ -2,7 +2,7 @@
 
 Run:  python bench/bench_speed.py [--res 256] [--max-depth 10] [--repeats 7]
                                   [--scenes cornell-box,cornell-box-spheres,pool]
-                                  [--integrators vcm,bdpt] [--kernels 6] [--baseline REV]
+                                  [--integrators vcm,bdpt,sppm] [--kernels 6] [--baseline REV]
                                   [--variant llvm_ad_rgb]
 
 ``--baseline REV`` also times ``src/pmint/integrators/vcm.py`` as it was at git revision REV
@@ -17,7 +17,10 @@ turns (a change of the machine's load hits them alike); the median wall time of 
 render's set-up and development) are reported, and the medians of the per-turn ratios to
 path's render: of the iteration, of the whole render and of the render's CPU (process) time,
 the figure least sensitive to other processes on the machine. The targets of issue #12
-(vcm <= 3x path, bdpt <= 2.5x path) are for the iteration.
+(vcm <= 3x path, bdpt <= 2.5x path) are for the iteration. ``--integrators ...,sppm``
+times one sppm iteration of 250 K photon paths too, against issue #12's target for it:
+at most 2 x path's render plus the time of tracing the 250 K photon paths alone (timed in
+the same turns); its summary ratio is scaled so that 2 is the target, like the others.
 
 Then the per-kernel breakdown of one more render of each, from Dr.Jit's kernel history:
 the largest kernels (time in ms, lanes, IR operations) and the rest summed, so the reader
@@ -41,6 +44,10 @@ except ImportError:
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 TARGETS = {"vcm": 3.0, "bdpt": 2.5}
+#: sppm's target (issue #12, item 2): one iteration of SPPM_PHOTONS photon paths within
+#: 2 x path's 1-spp render plus the time of tracing those photons alone.
+SPPM_PHOTONS = 250_000
+SPPM_TARGET = 2.0
 
 
 def load_avg() -> str:
@@ -126,10 +133,24 @@ def main():
     summary = []
     for name in args.scenes.split(","):
         scene = load_scene(name, res=args.res, max_depth=str(args.max_depth))
-        integ = {n: mi.load_dict({"type": n, "max_depth": args.max_depth}) for n in names}
+        integ = {n: mi.load_dict({"type": n, "max_depth": args.max_depth,
+                                  **({"photon_count": SPPM_PHOTONS} if n == "sppm" else {})})
+                 for n in names}
+        trace = []   # sppm: its photon pass alone, timed in the same turns
+
+        def timed_trace(seed):
+            from pmint.tracing.photons import trace_photons
+            dr.sync_thread()
+            t = time.perf_counter()
+            dr.eval(trace_photons(scene, SPPM_PHOTONS, seed=seed,
+                                  max_depth=args.max_depth).position)
+            dr.sync_thread()
+            return time.perf_counter() - t
         for n in names:                                     # compile
             for s in range(2):
                 timed_render(mi, dr, scene, integ[n], 1000 + s)
+        if "sppm" in names:
+            timed_trace(999)
         times = {n: [] for n in names}
         cpu = {n: [] for n in names}
         iters = {n: [] for n in names}
@@ -139,6 +160,8 @@ def main():
                 times[n].append(w)
                 cpu[n].append(c)
                 iters[n].append(i)
+            if "sppm" in names:
+                trace.append(timed_trace(rep))
         # Ratios per repeat (the integrators took turns), then their median.
         rel = lambda x, n: statistics.median(a / b for a, b in zip(x[n], x["path"]))
         print(f"\n== {name}  ({load_avg()})")
@@ -151,6 +174,14 @@ def main():
             r_it, r_w, r_c = rel(iters, n), rel(times, n), rel(cpu, n)
             print(f"  {n:10s} {statistics.median(iters[n]) * 1e3:8.1f} {spread:>16s} "
                   f"{r_it:9.2f}x {r_w:11.2f}x {r_c:8.2f}x{tgt}")
+            if n == "sppm":
+                # Per turn: the iteration over 2 x path's render plus the photons' tracing.
+                r_it = statistics.median(i / (SPPM_TARGET * p + t) * SPPM_TARGET for i, p, t
+                                         in zip(iters[n], iters["path"], trace))
+                target = SPPM_TARGET
+                print(f"  {'':10s} photon tracing alone ({SPPM_PHOTONS} paths) "
+                      f"{statistics.median(trace) * 1e3:.1f} ms; iteration / (2 x path + "
+                      f"tracing) = {r_it / SPPM_TARGET:.2f}  (target <= 1)")
             if n != "path":
                 summary.append((name, n, r_it, r_w, r_c, target))
         if args.kernels:
@@ -165,7 +196,8 @@ def main():
     print(f"\n== ratios to path at 1 spp: iteration, whole render, render CPU ({load_avg()})")
     for name, n, r_it, r_w, r_c, target in summary:
         ok = "" if target is None else "  ok" if r_it <= target else "  over target"
-        print(f"  {name:22s} {n:10s} {r_it:5.2f}x {r_w:5.2f}x {r_c:5.2f}x{ok}")
+        note = "  (sppm: iteration x 2 / (2 x path + photon tracing))" if n == "sppm" else ""
+        print(f"  {name:22s} {n:10s} {r_it:5.2f}x {r_w:5.2f}x {r_c:5.2f}x{ok}{note}")
 
 
 if __name__ == "__main__":

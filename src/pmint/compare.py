@@ -18,8 +18,9 @@ are compiled; the backend compile time of any kernel compiled during a measured 
 (Dr.Jit's kernel history) is subtracted from its wall time. A time budget is met by
 integrators with a ``timeout`` (``sppm``, ``ppm``: ``iterations=-1``) directly; for the
 others the samples per pixel are calibrated by short timed renders (a + b·spp fitted to
-the last two of 1, 4, 16, ... spp, stopping at a tenth of the budget) and the measured time
-of the real render is what is recorded.
+the last two of 1, 4, 16, ... spp, stopping at a quarter of the budget; a render that ends
+more than :data:`TIME_TOLERANCE` off the budget is redone with its spp scaled by
+budget / wall, twice at most) and the measured time of the real render is what is recorded.
 """
 from __future__ import annotations
 
@@ -43,6 +44,10 @@ __all__ = ["compare", "CSV_COLUMNS", "DEFAULT_PARAMS", "reference_at", "errors",
 #: Columns of results.csv, in order.
 CSV_COLUMNS = ("scene", "integrator", "budget_kind", "budget", "spp", "wall_time_s",
                "rmse", "relmse", "mare", "image_file", "seed", "mitsuba_version", "machine")
+
+#: A calibrated render (spp fitted to a time budget) that ends this far off its budget,
+#: relatively, is rendered again with its spp scaled by budget / wall (twice at most).
+TIME_TOLERANCE = 0.15
 
 #: Parameters an integrator gets unless the caller overrides them (``integrator_params``).
 #: Every integrator also gets the scene's ``$max_depth`` default, as the scene XML gives it.
@@ -212,14 +217,19 @@ def _timed_render(mi, scene, integ, spp: int, seed: int, split: bool = False):
 
 
 def _calibrate_spp(render, budget_s: float, max_spp: int) -> int:
-    """spp whose render takes about `budget_s`: time 1, 4, 16, ... spp until a tenth of the
-    budget (two at least), fit t = a + b·spp to the last two, solve for the budget."""
+    """spp whose render takes about `budget_s`: time 1, 4, 16, ... spp until a quarter of
+    the budget (two at least), fit t = a + b·spp to the last two, solve for the budget.
+
+    A quarter, not less: the cost per sample falls as the batches grow (pmint's integrators
+    amortise per-launch costs over more lanes), so a line through small renders overrates
+    it; from a tenth of the budget, ``photonmapper`` on caustic-point at 64² was given 530
+    spp that took 1.6 s of a 5 s budget."""
     pts = []
     s = 1
     while True:
         pts.append((s, render(s)))
         # Two points at least: a fixed cost (a photon pass) makes t(1) alone misleading.
-        if (len(pts) >= 2 and pts[-1][1] >= 0.1 * budget_s) or s >= max_spp:
+        if (len(pts) >= 2 and pts[-1][1] >= 0.25 * budget_s) or s >= max_spp:
             break
         s = min(4 * s, max_spp)
     (s1, t1), (s2, t2) = pts[-2] if len(pts) > 1 else (0, 0.0), pts[-1]
@@ -274,6 +284,15 @@ class _Renderer:
         else:
             integ, n_spp = self.base, budget
         image, wall, compile_s = _timed_render(mi, sc, integ, n_spp, seed, self.split)
+        if kind == "time" and not self.progressive:
+            # The calibration's line can miss (photonmapper: its photon maps' fixed cost
+            # varies, and per-sample cost falls with batch size; 1.8 s and 6.9 s were seen
+            # for 5 s budgets): scale the spp by budget / wall and render again, twice at most.
+            for _ in range(2):
+                if abs(wall / budget - 1.0) <= TIME_TOLERANCE or n_spp >= max_spp:
+                    break
+                n_spp = int(min(max(round(n_spp * budget / max(wall, 1e-9)), 1), max_spp))
+                image, wall, compile_s = _timed_render(mi, sc, integ, n_spp, seed, self.split)
         if self.progressive:
             n_spp = int(getattr(integ, "stats", {}).get("iterations", n_spp))
         return image, n_spp, wall, compile_s, used
