@@ -1,0 +1,100 @@
+"""The camera walk through delta chains shared by sppm and photonmapper (tracing/chains.py)."""
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import pmint  # noqa: F401
+from pmint.integrators.common import RNG, Film, add_at
+from pmint.tracing.chains import walk_delta_chain
+from render_utils import load_scene
+
+
+def _walk(scene, compact_lanes: bool, pick: bool, max_depth: int = 8, seed: int = 3):
+    """Per camera lane: the emission seen along the chain and Σ β·g(x) over the shaded
+    vertices x (g: a smooth function of the position and the depth)."""
+    film = Film(scene.sensors()[0])
+    _, ray, beta, _ = film.camera_rays(seed, 0, 1)
+    n = film.n_pixels
+    emitted, shaded, count = (dr.zeros(mi.Spectrum, n), dr.zeros(mi.Spectrum, n),
+                              dr.zeros(mi.Float, n))
+
+    def on_hit(depth, si, b, lanes, active):
+        add_at(emitted, dr.select(active, b * si.emitter(scene).eval(si, active), 0.0), lanes)
+
+    def value(depth, si, b):
+        return b * (1.0 + 0.25 * si.p.x + 0.1 * si.p.y + dr.opaque(mi.Float, depth))
+
+    if compact_lanes:
+        def on_smooth(depth, si, b, lanes, medium):
+            add_at(shaded, value(depth, si, b), lanes)
+            add_at(count, dr.select(dr.max(b, axis=0) > 0, 1.0, 0.0), lanes)
+    else:
+        def on_smooth(depth, si, b, lanes, medium, mask):
+            add_at(shaded, dr.select(mask, value(depth, si, b), 0.0), lanes)
+            add_at(count, dr.select(mask, 1.0, 0.0), lanes)
+
+    walk_delta_chain(scene, ray, beta, dr.arange(mi.UInt32, n), RNG(n, seed), max_depth,
+                     on_hit=on_hit, on_smooth=on_smooth, pick=pick, compact_lanes=compact_lanes)
+    dr.eval(emitted, shaded, count)
+    return np.array(emitted), np.array(shaded), np.array(count)
+
+
+@pytest.mark.parametrize("pick", [False, True])
+def test_compacted_and_whole_wavefronts_walk_alike(pick):
+    """Each lane draws its random numbers in the same order however the wavefront is kept,
+    so the photonmapper's compacted walk and sppm's masked one give the same sums, to the
+    bit, on a scene of glass and mirror spheres (chains of up to 8 delta bounces)."""
+    scene = load_scene("cornell-box-spheres", res=32)
+    a = _walk(scene, True, pick)
+    b = _walk(scene, False, pick)
+    for x, y in zip(a, b):
+        assert np.array_equal(x, y)
+    emitted, shaded, count = a
+    assert shaded.sum() > 0 and emitted.sum() > 0
+    if pick:   # one visible point per pixel at most
+        assert count.max() <= 1.0
+    else:      # the split shades every non-delta vertex of the chain
+        assert count.max() >= 1.0
+
+
+def _plastic_wall():
+    return mi.load_dict({
+        "type": "scene",
+        "wall": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(10.0),
+                 "bsdf": {"type": "plastic", "diffuse_reflectance": {"type": "rgb",
+                                                                     "value": 0.5}}},
+        "sensor": {"type": "perspective", "fov": 20,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 5], target=[0, 0, 0],
+                                                              up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 64, "height": 64,
+                            "rfilter": {"type": "box"}}},
+    })
+
+
+def test_pick_stops_at_both_lobe_vertices_half_the_time_with_weight_two():
+    """sppm's pick: at a plastic wall (smooth and delta lobes) a lane becomes the visible
+    point with probability 1/2 and weight 2, so the expected weight is the camera's."""
+    scene = _plastic_wall()
+    film = Film(scene.sensors()[0])
+    _, ray, beta, _ = film.camera_rays(5, 0, 1)
+    n = film.n_pixels
+    got_w = dr.zeros(mi.Spectrum, n)
+    got = dr.zeros(mi.Float, n)
+
+    def on_smooth(depth, si, b, lanes, medium, mask):
+        add_at(got_w, dr.select(mask, b, 0.0), lanes)
+        add_at(got, dr.select(mask, 1.0, 0.0), lanes)
+
+    walk_delta_chain(scene, ray, beta, dr.arange(mi.UInt32, n), RNG(n, 5), 0,
+                     on_hit=lambda *a: None, on_smooth=on_smooth, pick=True,
+                     compact_lanes=False)
+    got, got_w = np.array(got), np.array(got_w)[0]
+    beta = np.broadcast_to(np.array(beta)[0], got.shape)   # (the sensor weight may be one value)
+    frac = got.mean()
+    assert abs(frac - 0.5) < 5 * np.sqrt(0.25 / n), frac
+    stopped = got > 0
+    np.testing.assert_allclose(got_w[stopped], 2.0 * beta[stopped], rtol=1e-6)
+    assert abs(got_w.sum() / beta.sum() - 1.0) < 5 * np.sqrt(1.0 / n)
