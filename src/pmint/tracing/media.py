@@ -38,7 +38,7 @@ import drjit as dr
 import mitsuba as mi
 
 from ..scene_info import scene_shapes
-from ..util import channel_mean  # noqa: F401 (pmint.tracing.media.channel_mean)
+from ..util import channel_mean
 from .rays import offset_origin, surface_offset
 from .transport import NULL_MAX_PASSES, has_null, null_step
 
