@@ -187,3 +187,24 @@ def test_large_spp_split_into_averaged_renders(tmp_path, monkeypatch):
              for n, s in ((2, 0), (2, 7919), (1, 2 * 7919))]
     np.testing.assert_allclose(img, (2 * parts[0] + 2 * parts[1] + parts[2]) / 5,
                                rtol=1e-5, atol=1e-6)
+
+
+TOLERANCE = cmp.TIME_TOLERANCE
+
+
+@pytest.mark.parametrize("tolerance, ok", [(TOLERANCE, True), (float("inf"), False)])
+def test_time_budget_met_where_the_calibration_line_misses(monkeypatch, tolerance, ok):
+    """A render whose cost per sample falls with spp (t = 0.05 + 0.002 spp^0.7 s here, as
+    pmint's batching makes it) is mis-calibrated from small renders: the calibrated render
+    ends far off a 2 s budget, and the re-render by budget / wall brings it within
+    TIME_TOLERANCE (without it, infinite tolerance, it stays off: the test can fail)."""
+    wall_of = lambda spp: 0.05 + 0.002 * spp ** 0.7
+    monkeypatch.setattr(cmp, "_timed_render",
+                        lambda mi, sc, integ, spp, seed, split=False:
+                        (np.zeros((1, 1, 3), np.float32), wall_of(spp), 0.0))
+    monkeypatch.setattr(cmp, "TIME_TOLERANCE", tolerance)
+    r = object.__new__(cmp._Renderer)
+    r.mi, r.sc, r.name, r.params = None, None, "fake", {}
+    r.base, r.progressive, r.split = object(), False, False
+    _, spp, wall, _, _ = r.render("time", 2.0, 0, 1 << 24)
+    assert (abs(wall / 2.0 - 1.0) <= TOLERANCE) == ok, (spp, wall)
