@@ -33,11 +33,16 @@ BEGIN, END = "<!-- equal-time table -->", "<!-- end equal-time table -->"
 INTEGRATORS = "path,bdpt,vcm,sppm,photonmapper"
 
 
-def surface_scenes(mi, names) -> list[str]:
-    """The bundled scenes with a reference and no participating medium."""
+def surface_scenes(mi, names, integrators) -> dict:
+    """{scene: refusals} for the bundled scenes with a reference and no participating
+    medium; refusals: {integrator: reason} for the pmint integrators that refuse the scene
+    (e.g. ``vcm`` and ``bdpt`` take only the perspective sensor), from
+    :func:`pmint.support.check_scene`."""
+    import pmint
     from pmint import scenes
+    from pmint.support import UnsupportedScene, check_scene
     from pmint.tracing.media import scene_media
-    out = []
+    out = {}
     for name in names:
         if scenes.reference(name) is None:
             continue
@@ -45,24 +50,13 @@ def surface_scenes(mi, names) -> list[str]:
         if scene_media(sc):
             print(f"{name}: has participating media, left out (vcm and bdpt refuse them)")
             continue
-        out.append(name)
-    return out
-
-
-def refusals(mi, name, integrators) -> dict:
-    """{integrator: reason} for the pmint integrators that refuse the scene (e.g. ``vcm`` and
-    ``bdpt`` take only the perspective sensor), from :func:`pmint.support.check_scene`."""
-    import pmint
-    from pmint import scenes
-    from pmint.support import UnsupportedScene, check_scene
-    sc = mi.load_file(str(scenes.path(name)), res="16", integrator="path")
-    out = {}
-    for n in integrators:
-        if n in pmint.INTEGRATORS:
-            try:
-                check_scene(sc, sc.sensors()[0], n)
-            except UnsupportedScene as e:
-                out[n] = str(e)
+        out[name] = {}
+        for n in integrators:
+            if n in pmint.INTEGRATORS:
+                try:
+                    check_scene(sc, sc.sensors()[0], n)
+                except UnsupportedScene as e:
+                    out[name][n] = str(e)
     return out
 
 
@@ -121,20 +115,18 @@ def main(argv=None) -> int:
     unknown = [s for s in names if s not in scenes.names()]
     if unknown:
         ap.error(f"--scenes: not bundled scenes: {', '.join(unknown)} (bundled: {', '.join(scenes.names())})")
-    names = surface_scenes(mi, names)
-    rows, refused = [], {}
+    refused = surface_scenes(mi, names, integrators)
+    names, rows = list(refused), []
     if a.from_csv:
         with open(a.csv, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if r["scene"] in names]
+            rows = [r for r in csv.DictReader(f) if r["scene"] in refused]
         names = list(dict.fromkeys(r["scene"] for r in rows))
-        refused = {name: refusals(mi, name, integrators) for name in names}
         budgets = {float(r["budget"]) for r in rows}
         if len(budgets) == 1:
             a.seconds = budgets.pop()
     Path(a.csv).parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         for name in [] if a.from_csv else names:
-            refused[name] = refusals(mi, name, integrators)
             for n, why in refused[name].items():
                 print(f"{name}: {why}")
             todo = [n for n in integrators if n not in refused[name]]

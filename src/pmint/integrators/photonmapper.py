@@ -27,10 +27,10 @@ from ..search.grid import HashGrid
 from ..support import check_scene
 from ..tracing.media import (after_surface, march, sample_channel, sample_emitter_medium,
                              scene_media, sensor_medium, SceneMedia, walk_to_event)
-from ..tracing.chains import walk_delta_chain
+from ..tracing.chains import delta_flags, walk_delta_chain
 from ..tracing.photons import trace_photons
 from ..tracing.rays import sample_emitter_visible, spawn_ray
-from ..tracing.transport import (has_delta_scatter, has_null, has_smooth_transmission,
+from ..tracing.transport import (has_null, has_smooth_transmission,
                                  intersect, sample_lobes, scene_lobes,
                                  SceneLobes)
 from .common import (RNG, Film, accumulator, add_at, begin_render, mis_power,
@@ -650,11 +650,9 @@ class PhotonMapper(mi.SamplingIntegrator):
         bsdf = si.bsdf(ray)
         flags = bsdf.flags()
         dr.eval(si, flags)
-        out = self.gather_estimate(maps, si, flags, active & mi.has_flag(flags, mi.BSDFFlags.Smooth),
-                                   photon_depth=left)
         null = maps["lobes"].null
-        delta = active & (has_delta_scatter(flags) if null or self._media else
-                          mi.has_flag(flags, mi.BSDFFlags.Delta))
+        smooth, delta = delta_flags(flags, active, null, self._media)
+        out = self.gather_estimate(maps, si, flags, smooth, photon_depth=left)
         chain = self.max_specular_depth - 1 if left is None else \
             min(self.max_specular_depth - 1, left - 1)
         if chain < 0 or not dr.any(delta):

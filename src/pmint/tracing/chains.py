@@ -38,6 +38,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from ..estimators import delta_context
 from ..integrators.common import compact
 from .media import after_surface, sample_channel
 from .rays import spawn_ray
@@ -78,8 +79,7 @@ def walk_delta_chain(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, max_depth
         return
     lanes = mi.UInt32(lanes)
     dr.make_opaque(lanes)   # a stored array at every depth (an arange would fold into gathers)
-    ctx = mi.BSDFContext(mi.TransportMode.Radiance)
-    ctx.type_mask = int(mi.BSDFFlags.Delta)
+    ctx = delta_context()
     if media and channel is None:
         channel = sample_channel(rng.next_1d(), media.spectral)
     walking = True if compact_lanes else dr.full(mi.Bool, True, dr.width(lanes))
