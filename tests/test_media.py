@@ -491,12 +491,13 @@ def test_medium_without_emitter_and_heterogeneous_empty_regions():
 
 
 def test_media_refused_by_integrators_that_ignore_them():
+    """vcm's merging modes (its default among them) refuse media; bdpt renders them
+    (test_vcm_media.py)."""
     scene = mi.load_dict(fog_box(res=8))
-    for name in ("vcm", "bdpt"):
-        with pytest.raises(Exception) as err:
-            mi.render(scene, integrator=mi.load_dict({"type": name}), spp=1)
-        msg = repr(err.value) + repr(err.value.__cause__)
-        assert "fog" in msg and "sppm" in msg, msg
+    with pytest.raises(Exception) as err:
+        mi.render(scene, integrator=mi.load_dict({"type": "vcm"}), spp=1)
+    msg = repr(err.value) + repr(err.value.__cause__)
+    assert "fog" in msg and "sppm" in msg, msg
 
 
 # ---------------------------------------------------------------------- analytic single scattering

@@ -266,11 +266,12 @@ def test_textured_area_emitter_power():
 
 
 def test_media_refusal_names_medium_and_shape_in_every_integrator():
-    """vcm and bdpt refuse media, naming the medium and the shape; photonmapper, sppm and
-    ppm render them (their lines of the matrix compare with volpath)."""
+    """vcm (its default mode merges) refuses media, naming the medium and the shape;
+    photonmapper, sppm, ppm and bdpt render them (their lines of the matrix compare with
+    volpath)."""
     scene = mi.load_dict(support.find("homogeneous (interior of a null-bounded shape)").edit(support.emitter_stage()))
     for name in support.INTEGRATORS:
-        if name in support.MEDIA_INTEGRATORS:
+        if name in support.MEDIA_INTEGRATORS and name not in support.NO_MEDIA:
             support.check_scene(scene, scene.sensors()[0], name)
             continue
         with pytest.raises(support.UnsupportedScene, match=r"medium 'fog' \(homogeneous\).*shape 'ball'"):

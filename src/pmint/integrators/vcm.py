@@ -47,6 +47,10 @@ Departures and their reasons (each keeps the estimator unbiased, see the tests):
   actually uses (spheres sample their visible cone): the estimate itself divides by the
   true pdf, so the weights only lose some optimality.
 
+Participating media (modes bpt, pt, lt): integrators/vcm_media.py, with the volume-measure
+pdfs of medium vertices in the MIS quantities (Křivánek et al. 2014); the merging modes
+refuse media for now.
+
 Iterations are independent given (seed, global iteration index): the radius of iteration i
 (1-based) is r_i = r_1 i^((α-1)/2), and the result of a range of iterations is a mergeable
 :class:`~pmint.partial.Partial` (with one layer per technique group).
@@ -65,7 +69,11 @@ from ..params import Params
 from ..scene_info import check_radius_precision, scene_features, scene_shapes
 from ..search.grid import HashGrid
 from ..support import check_scene
+from ..tracing.media import emitter_media, medium_table, sample_channel, scene_media, sensor_medium
 from ..tracing.photons import SAFETY_MAX_DEPTH
+from ..tracing.rays import surface_offset
+from . import vcm_media as VM
+from .vcm_media import Vertex
 from .common import RNG, Film, begin_render, iteration_count, plain_seed, seed_hash
 from ..partial import Partial
 
@@ -287,7 +295,7 @@ class LightVertices:
     GEOMETRY = ("p", "n", "sh_frame", "uv", "wi", "shape", "prim_index")
     PARTIALS = ("dp_du", "dp_dv")
 
-    def __init__(self, partials: bool = False):
+    def __init__(self, partials: bool = False, media: bool = False):
         # What merging reads first (the first four packets, in RGB and mono), then the rest.
         t = {"wi": mi.Vector3f, "n": mi.Normal3f, "p": mi.Point3f, "beta": mi.Spectrum,
              "dvcm": mi.Float, "dvm": mi.Float, "depth": mi.UInt32, "dvc": mi.Float,
@@ -295,6 +303,11 @@ class LightVertices:
              "prim_index": mi.UInt32, "bsdf": mi.BSDFPtr}
         if partials:
             t["dp_du"] = t["dp_dv"] = mi.Vector3f
+        if media:
+            # The medium of a medium vertex (of a surface vertex: the ray's side) and its
+            # MIS factor σ_t (vcm_media.py); depth's VOL_BIT marks medium vertices.
+            t["medium"], t["sig"] = mi.MediumPtr, mi.Float
+        self.media = media
         self.records = Records(t)
         self.partials = partials
         #: Where vertex i (in (path, depth) order) is stored; None: at i.
@@ -409,7 +422,11 @@ class VCM(mi.SamplingIntegrator):
 
     Supported: any Mitsuba BSDF (delta lobes are never connected or merged), area, point,
     spot, directional, constant and environment-map emitters, the ``perspective`` sensor
-    (pinhole; other sensors are refused). The image is developed per pixel with a box
+    (pinhole; other sensors are refused). Participating media (``homogeneous``,
+    ``heterogeneous``, any phase function, bounded by ``null`` or other surfaces, the sensor
+    inside one or not) in the modes without merging, ``bpt``, ``pt`` and ``lt``: medium
+    vertices on both sub-paths, transmittance on every connection
+    (integrators/vcm_media.py); ``vcm`` and ``bpm`` refuse media for now. The image is developed per pixel with a box
     filter (light tracing splats into the pixel its ray hits), whatever the film's filter.
     :attr:`stats` says what the last render did; :attr:`partial` holds its mergeable result
     (:meth:`render_partial` renders a range of global iterations).
@@ -512,7 +529,7 @@ class VCM(mi.SamplingIntegrator):
 
     # ------------------------------------------------------------------ the loop
     def _run(self, scene, film: Film, seed: int, first: int, n_max: int | None):
-        check_scene(scene, film.sensor, self.NAME)
+        check_scene(scene, film.sensor, self.NAME, merging=bool(self.c_vm))
         self._check_sensor(film.sensor)
         t0 = time.perf_counter()
         deadline = t0 + self.timeout if self.timeout > 0 else None
@@ -531,6 +548,9 @@ class VCM(mi.SamplingIntegrator):
             self._buffer_for = n_light
         self._partials = _reads_uv_partials(scene)
         self._transmission = _has_smooth_transmission(scene)
+        self._media = scene_media(scene)
+        if self._media:
+            self._emitter_media = medium_table(emitter_media(scene) + [None])
         nch = dr.size_v(mi.Spectrum)
         acc = {k: dr.zeros(mi.Spectrum, n_px) for k in ("sum", "sq", *LAYERS)}
         for v in acc.values():
@@ -612,6 +632,7 @@ class VCM(mi.SamplingIntegrator):
             "r": dr.opaque(mi.Float, r),
             "n_light": dr.opaque(mi.Float, float(n_light)),
             "n_px": dr.opaque(mi.Float, float(n_px)),
+            "unit": dr.opaque(mi.Float, self._unit),
         }
         layers = {k: dr.zeros(mi.Spectrum, n_px) for k in LAYERS}
         for v in layers.values():
@@ -640,7 +661,7 @@ class VCM(mi.SamplingIntegrator):
     # ------------------------------------------------------------------ light sub-paths
     def _start_light(self, scene, rng, n):
         """Light sub-path origins: (ray, β, dVCM, dVC, dVM, infinite, active, the vertex's
-        position) per lane (report eq. 31-33)."""
+        position, the emitter's index) per lane (report eq. 31-33)."""
         em = self._emitters
         mis = self.mis
         idx, w_pick, _ = scene.sample_emitter(rng.next_1d())
@@ -693,7 +714,7 @@ class VCM(mi.SamplingIntegrator):
         dvm = dvc * self._f["hit_vm"]                                      # eq. 33 (see above)
         infinite = env | (kind == _DELTA_DIR)
         origin = dr.select(area, ps.p, ray.o)    # the vertex itself, not the offset ray origin
-        return ray, beta, dvcm, dvc, dvm, infinite, ok, origin
+        return ray, beta, dvcm, dvc, dvm, infinite, ok, origin, idx
 
     def _delta_emission(self, scene, ptr, idx, u1, s2, s3, delta, n):
         """(ray, weight) of ``sample_ray`` at the lanes of delta emitters. One call per delta
@@ -751,9 +772,10 @@ class VCM(mi.SamplingIntegrator):
 
     def _trace_light(self, scene, film, seed, n_light, layers, store, cap):
         mis, f = self.mis, self._f
+        media = self._media
         rng = RNG(n_light, seed)
-        ray, beta, dvcm, dvc, dvm, infinite, active, origin = self._start_light(scene, rng,
-                                                                                n_light)
+        ray, beta, dvcm, dvc, dvm, infinite, active, origin, em_idx = self._start_light(
+            scene, rng, n_light)
         ctx = mi.BSDFContext(mi.TransportMode.Importance)
         sensor = film.sensor
         w_img, h_img = (int(c) for c in film.size)
@@ -768,26 +790,48 @@ class VCM(mi.SamplingIntegrator):
         counter = dr.zeros(mi.UInt32, 1)
         dr.make_opaque(counter)
         if store:
-            buf = LightVertices(self._partials)
+            buf = LightVertices(self._partials, bool(media))
             buf.records.allocate(cap)
             path_of, rank_of = dr.empty(mi.UInt32, cap), dr.empty(mi.UInt32, cap)
             splats = dr.empty(mi.Float, 4 * cap)    # light tracing: value, pixel
         cap_op = dr.opaque(mi.UInt32, cap)
+        if media:
+            # The medium each light path starts in (its emitter's) and its colour channel.
+            medium0 = dr.gather(mi.MediumPtr, self._emitter_media, em_idx)
+            channel = sample_channel(rng.next_1d(), media.spectral) if media.spectral else None
 
-        def body(depth, active, capped, ray, beta, dvcm, dvc, dvm, pid, n_path, pcg, prev_p):
+        def body(depth, active, capped, ray, beta, dvcm, dvc, dvm, pid, n_path, pcg, prev_p,
+                 *med):
             r = RNG.__new__(RNG)
             r.pcg = pcg
-            si = scene.ray_intersect(ray, active)
-            valid = active & si.is_valid()
-            bsdf = si.bsdf(ray)
-            smooth = valid & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-            # ---------------------- MIS update at the hit (eq. 34-36)
-            cos_in = dr.abs(dr.dot(si.n, ray.d))
+            beta_in = beta
+            if media:
+                medium, ch = med[0], (med[1] if media.spectral else mi.UInt32(0))
+                seg = VM.walk(scene, ray, medium, r.pcg, ch, active, media.heterogeneous)
+                si, vol, ray_in = seg.si, seg.vol, seg.ray
+                valid = active & (si.is_valid() | vol)
+                beta = dr.select(active, beta * seg.weight *
+                                 dr.select(vol, mi.Spectrum(seg.mei.sigma_s), 1.0), beta)
+                medium = seg.medium
+                bsdf = si.bsdf(ray_in)
+                v = Vertex(si, bsdf, vol, seg.mei, medium, VM.sigma_mis(seg.mei, f["unit"]))
+                smooth = valid & (vol | mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth))
+            else:
+                si = scene.ray_intersect(ray, active)
+                valid = active & si.is_valid()
+                bsdf = si.bsdf(ray)
+                v = Vertex(si, bsdf)
+                smooth = valid & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+                ray_in = ray
+            # ---------------------- MIS update at the hit (eq. 34-36; media: vcm_media.py)
+            cos_in = v.c(ray_in.d)
             # Distances between the vertices, not si.t: a ray starts off its surface by
             # ~1e-4 (1 + |p|), 0.9 units at 1e4 from the origin, and MIS weights computed from
             # such lengths did not sum to one there.
             g = dr.select(infinite & (depth == 1), 1.0,
-                          mis(dr.squared_norm(si.p - prev_p) * f["inv_L2"]))
+                          mis(dr.squared_norm(v.p - prev_p) * f["inv_L2"]))
+            if media:
+                g = g / mis(VM.tr_mis(seg.tau))
             inv_cos = 1.0 / mis(dr.maximum(cos_in, 1e-12))
             dvcm, dvc, dvm = dvcm * g * inv_cos, dvc * inv_cos, dvm * inv_cos
             # ---------------------- store the vertex
@@ -799,6 +843,17 @@ class VCM(mi.SamplingIntegrator):
                     depth_rec = dr.select(_smooth_transmissive(bsdf), depth | _TRANS_BIT, depth)
                 rec = {**LightVertices.record(si, bsdf, self._partials), "beta": beta, "dvcm": dvcm,
                        "dvc": dvc, "dvm": dvm, "depth": depth_rec}
+                if media:
+                    wi = -ray_in.d
+                    fr = mi.Frame3f(wi)
+                    sh = si.sh_frame
+                    rec.update({
+                        "p": v.p, "wi": dr.select(vol, wi, rec["wi"]),
+                        "n": dr.select(vol, mi.Normal3f(0.0), si.n),
+                        "sh_frame": mi.Frame3f(dr.select(vol, fr.s, sh.s), dr.select(vol, fr.t, sh.t),
+                                               dr.select(vol, fr.n, sh.n)),
+                        "depth": dr.select(vol, depth_rec | VM.VOL_BIT, depth_rec),
+                        "medium": medium, "sig": v.sig})
                 buf.records.store(rec, slot, ok)
                 dr.scatter(path_of, pid, slot, ok)
                 dr.scatter(rank_of, n_path, slot, ok)
@@ -806,29 +861,39 @@ class VCM(mi.SamplingIntegrator):
             # ---------------------- connect to the camera (light tracing, eq. 46)
             if do_lt:
                 cam = mi.Bool(smooth)
-                ds, w_sens = sensor.sample_direction(si, r.next_2d(), cam)
+                ds, w_sens = sensor.sample_direction(v.interaction() if media else si,
+                                                     r.next_2d(), cam)
                 cam &= ds.pdf > 0
-                wo = si.to_local(ds.d)
-                f_l = bsdf.eval(ctx, si, wo, cam)
+                f_l = v.eval(ctx, ds.d, cam)
                 pix = mi.Vector2i(dr.floor(ds.uv - crop))
                 cam &= (pix.x >= 0) & (pix.y >= 0) & (pix.x < w_img) & (pix.y < h_img)
-                cos_l = dr.abs(dr.dot(si.n, ds.d))
+                cos_l = v.c(ds.d)
+                if media:
+                    # Transmittance to the lens; T̃ in the camera's pdf (vcm_media.py).
+                    o = v.origin(ds.d)
+                    tr, tau = VM.shadow(scene, o, ds.d, dr.norm(ds.p - o) * (1.0 - 1e-5),
+                                        v.medium_towards(ds.d), r.pcg, ch, cam,
+                                        media.heterogeneous)
+                    cos_l = cos_l * VM.tr_mis(tau)
                 # The sensor's weight is W(ω)/d² with W normalised over the image: the
                 # per-pixel importance is W n_px, the camera's area pdf at the vertex
                 # p_A = W n_px cos_l / d².
                 if self.mode == "lt":
                     weight = mi.Float(1.0)
                 else:
-                    si_rev = mi.SurfaceInteraction3f(si)
-                    si_rev.wi = wo
-                    pdf_rev = bsdf.pdf(ctx, si_rev, si.wi, cam & (dvc > 0))
+                    pdf_rev = v.pdf_rev(ctx, ds.d, cam & (dvc > 0))
                     cam_pdf_a = w_sens[0] * f["n_px"] * cos_l * f["L2"]
                     w_light = mis(cam_pdf_a / f["n_light"]) * (
                         f["vm"] + dvcm * self.c_vc + dvc * mis(pdf_rev))
                     weight = 1.0 / (1.0 + w_light)
                 value = beta * f_l * w_sens * (weight * f["n_px"] / f["n_light"])
+                if media:
+                    value = value * tr
                 cam &= dr.all(dr.isfinite(value), axis=0) & (dr.max(value, axis=0) > 0)
-                vis = cam & ~scene.ray_test(si.spawn_ray_to(ds.p), cam)
+                if media:
+                    vis = cam
+                else:
+                    vis = cam & ~scene.ray_test(si.spawn_ray_to(ds.p), cam)
                 pidx = mi.UInt32(pix.y) * w_img + mi.UInt32(pix.x)
                 if store:
                     # Kept with the vertex and added to the image after the loop: random
@@ -844,17 +909,24 @@ class VCM(mi.SamplingIntegrator):
             # ---------------------- continue (eq. 34-36, the part known at scattering)
             go = valid & (depth < max_d)
             capped |= valid & (depth >= max_d) & (md == -1)
-            alive, ray, beta, dvcm, dvc, dvm, prev_p = self._scatter(
-                si, bsdf, ctx, r, go, depth >= rr_depth, True, ray, beta, dvcm, dvc, dvm, prev_p)
-            return depth + 1, alive, capped, ray, beta, dvcm, dvc, dvm, pid, n_path, pcg, prev_p
+            out = self._scatter(v, ctx, r, go, depth >= rr_depth, True, ray, beta, dvcm, dvc,
+                                dvm, prev_p, beta_in, medium if media else None)
+            alive, ray, beta, dvcm, dvc, dvm, prev_p = out[:7]
+            if media:
+                med = (out[7],) + med[1:]
+            return (depth + 1, alive, capped, ray, beta, dvcm, dvc, dvm, pid, n_path, pcg,
+                    prev_p, *med)
 
         state = (dr.full(mi.UInt32, 1, n_light), mi.Bool(active), dr.zeros(mi.Bool, n_light),
                  mi.Ray3f(ray), mi.Spectrum(beta), mi.Float(dvcm), mi.Float(dvc), mi.Float(dvm),
                  dr.arange(mi.UInt32, n_light), dr.zeros(mi.UInt32, n_light), rng.pcg,
                  mi.Point3f(origin))
-        out = _loop(state, body, ("depth", "active", "capped", "ray", "beta", "dvcm", "dvc",
-                                  "dvm", "pid", "n_path", "pcg", "prev_p"),
-                    "pmint.vcm.light_path")
+        labels = ("depth", "active", "capped", "ray", "beta", "dvcm", "dvc", "dvm", "pid",
+                  "n_path", "pcg", "prev_p")
+        if media:
+            state += (medium0,) + ((channel,) if media.spectral else ())
+            labels += ("medium",) + (("channel",) if media.spectral else ())
+        out = _loop(state, body, labels, "pmint.vcm.light_path")
         capped, stored_per_path = out[2], out[9]
         dr.eval(light_img, counter, capped, *((buf.records.data, path_of, rank_of,
                                                stored_per_path, splats) if store else ()))
@@ -883,33 +955,35 @@ class VCM(mi.SamplingIntegrator):
         dr.eval(buf.slot_of)
         return buf, n_stored, int(n_capped[0])
 
-    def _scatter(self, si, bsdf, ctx, r, go, rr_on, light, ray, beta, dvcm, dvc, dvm, prev_p):
-        """Continue a sub-path from ``si`` by BSDF sampling, with Russian roulette after
-        rr_depth and the MIS update; lanes that stop keep their state.
+    def _scatter(self, v: Vertex, ctx, r, go, rr_on, light, ray, beta, dvcm, dvc, dvm, prev_p,
+                 beta_ref=None, medium=None):
+        """Continue a sub-path from the vertex ``v`` by BSDF (or phase function) sampling, with
+        Russian roulette after rr_depth and the MIS update; lanes that stop keep their state.
+        With ``medium`` (media scenes), also returns the medium the new ray travels in.
 
-        Roulette: light sub-paths survive with q = min(1, max β_new / max β) (the photon
-        tracer's rule: their throughput stays about constant), eye sub-paths with Mitsuba's
+        Roulette: light sub-paths survive with q = min(1, max β_new / max β_ref) (the photon
+        tracer's rule: their throughput stays about constant; β_ref is β before the segment
+        that reached the vertex, so a medium's albedo counts), eye sub-paths with Mitsuba's
         q = min(max β, 0.95) (β starts at the sensor weight, ~1)."""
-        bs, w = bsdf.sample(ctx, si, r.next_1d(), r.next_2d(), go)
-        is_delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
-        wo_world = si.to_world(bs.wo)
-        cos_out = dr.abs(dr.dot(si.n, wo_world))
-        si_rev = mi.SurfaceInteraction3f(si)
-        si_rev.wi = bs.wo
-        pdf_rev = dr.select(is_delta, bs.pdf, bsdf.pdf(ctx, si_rev, si.wi, go & ~is_delta))
+        wo_world, w, pdf, pdf_rev, is_delta = v.sample(ctx, r.next_1d(), r.next_2d(), go)
+        cos_out = v.c(wo_world)
         beta_new = beta * w
         if light:
-            q = dr.minimum(dr.max(beta_new, axis=0) / dr.maximum(dr.max(beta, axis=0), 1e-30), 1.0)
+            ref = beta if beta_ref is None else beta_ref
+            q = dr.minimum(dr.max(beta_new, axis=0) / dr.maximum(dr.max(ref, axis=0), 1e-30), 1.0)
         else:
             q = dr.minimum(dr.max(beta_new, axis=0), 0.95)
         q = dr.select(rr_on, q, 1.0)
-        alive = go & (bs.pdf > 0) & (dr.max(beta_new, axis=0) > 0) & (r.next_1d() < q)
+        alive = go & (pdf > 0) & (dr.max(beta_new, axis=0) > 0) & (r.next_1d() < q)
         beta = dr.select(alive, beta_new / dr.maximum(q, 1e-30), beta)
-        dvcm_n, dvc_n, dvm_n = self._scatter_update(dvcm, dvc, dvm, bs.pdf, pdf_rev, cos_out,
+        dvcm_n, dvc_n, dvm_n = self._scatter_update(dvcm, dvc, dvm, pdf, pdf_rev, cos_out,
                                                     is_delta)
-        return (alive, dr.select(alive, _spawn(si, wo_world), ray), beta,
-                dr.select(alive, dvcm_n, dvcm), dr.select(alive, dvc_n, dvc),
-                dr.select(alive, dvm_n, dvm), dr.select(alive, si.p, prev_p))
+        out = (alive, dr.select(alive, v.spawn(wo_world), ray), beta,
+               dr.select(alive, dvcm_n, dvcm), dr.select(alive, dvc_n, dvc),
+               dr.select(alive, dvm_n, dvm), dr.select(alive, v.p, prev_p))
+        if medium is not None:
+            out += (dr.select(alive, v.medium_towards(wo_world), medium),)
+        return out
 
     def _scatter_update(self, dvcm, dvc, dvm, pdf_fwd, pdf_rev, cos_out, is_delta):
         """The scattering part of report eq. 34-36 (dVCM takes d²/cos at the next hit), with the
@@ -957,19 +1031,41 @@ class VCM(mi.SamplingIntegrator):
         rr_depth = dr.opaque(mi.UInt32, self.rr_depth)
         hide = self.hide_emitters
         lt_only = self.mode == "lt"
+        media = self._media
+        if media:
+            # Camera rays start in the sensor's medium; one colour channel per eye path.
+            medium0 = sensor_medium(sensor, n_px)
+            channel = sample_channel(rng.next_1d(), media.spectral) if media.spectral else None
 
-        def body(t, active, ray, beta, dvcm, dvc, dvm, prev_p, pcg, L_uni, L_conn, L_vm):
+        def body(t, active, ray, beta, dvcm, dvc, dvm, prev_p, pcg, L_uni, L_conn, L_vm, *med):
             r = RNG.__new__(RNG)
             r.pcg = pcg
-            si = scene.ray_intersect(ray, active)
-            valid = active & si.is_valid()
+            ch = None
+            if media:
+                medium, ch = med[0], (med[1] if media.spectral else mi.UInt32(0))
+                seg = VM.walk(scene, ray, medium, r.pcg, ch, active, media.heterogeneous)
+                si, vol, ray = seg.si, seg.vol, seg.ray
+                valid = active & (si.is_valid() | vol)
+                beta = dr.select(active, beta * seg.weight *
+                                 dr.select(vol, mi.Spectrum(seg.mei.sigma_s), 1.0), beta)
+                medium = seg.medium
+                bsdf = si.bsdf(ray)
+                v = Vertex(si, bsdf, vol, seg.mei, medium, VM.sigma_mis(seg.mei, f["unit"]))
+                t_mis = mis(VM.tr_mis(seg.tau))    # T̃ of the segment (vcm_media.py)
+            else:
+                si = scene.ray_intersect(ray, active)
+                valid = active & si.is_valid()
+                bsdf = si.bsdf(ray)
+                v = Vertex(si, bsdf)
             first = t == 1
-            cos_in = dr.abs(dr.dot(si.n, ray.d))
-            seg2 = dr.squared_norm(si.p - prev_p)   # not si.t: see the light sub-paths
+            cos_in = v.c(ray.d)
+            seg2 = dr.squared_norm(v.p - prev_p)   # not si.t: see the light sub-paths
             # ---------------------- the eye path hits an emitter (eq. 43)
             if em is not None:
                 ptr = si.emitter(scene, active)
                 has = active & (dr.reinterpret_array(mi.UInt32, ptr) != 0)
+                if media:
+                    has &= ~vol
                 le = ptr.eval(si, has)
                 if lt_only:
                     w_hit = dr.select(first, 0.0 if hide else 1.0, 0.0)
@@ -987,6 +1083,8 @@ class VCM(mi.SamplingIntegrator):
                     # dVC only 1/cos); an infinite one is reached without it.
                     inv_cos_e = 1.0 / mis(dr.maximum(cos_in, 1e-12))
                     g_vcm = dr.select(is_area, mis(seg2 * f["inv_L2"]) * inv_cos_e, 1.0)
+                    if media:
+                        g_vcm = g_vcm / t_mis
                     g_vc = dr.select(is_area, inv_cos_e, 1.0)
                     w_cam = mis(pdf_direct) * dvcm * g_vcm * self.c_nee + mis(pdf_emit) * dvc * g_vc
                     w_hit = dr.select(first, 0.0 if hide else 1.0, 1.0 / (1.0 + w_cam))
@@ -995,19 +1093,21 @@ class VCM(mi.SamplingIntegrator):
             # ---------------------- MIS update at the hit (eq. 34-36)
             inv_cos = 1.0 / mis(dr.maximum(cos_in, 1e-12))
             dvcm = dvcm * mis(seg2 * f["inv_L2"]) * inv_cos
+            if media:
+                dvcm = dvcm / t_mis
             dvc, dvm = dvc * inv_cos, dvm * inv_cos
             inner = valid & (t < max_len) & (not lt_only)
-            bsdf = si.bsdf(ray)
-            smooth = inner & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+            smooth_lobe = mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+            smooth = inner & ((vol | smooth_lobe) if media else smooth_lobe)
             if not lt_only:
                 # ---------------------- next event estimation (eq. 44, 45)
                 if self.c_nee and em is not None:
-                    L_uni += self._next_event(scene, si, bsdf, ctx, r, beta, dvcm, dvc, smooth)
+                    L_uni += self._next_event(scene, v, ctx, r, beta, dvcm, dvc, smooth, ch)
                 # ---------------------- connections to light vertices (eq. 40, 41)
                 if self.c_vc and n_verts:
                     for _ in range(self.connections):
-                        L_conn += self._connect(scene, si, bsdf, ctx, ctx_l, r, verts, beta,
-                                                dvcm, dvc, smooth, t, n_verts)
+                        L_conn += self._connect(scene, v, ctx, ctx_l, r, verts, beta,
+                                                dvcm, dvc, smooth, t, n_verts, ch)
                 # ---------------------- merging (eq. 38, 39)
                 if self.c_vm and grid is not None:
                     # Russian roulette on merging: probability q, weight 1/q (unbiased, the
@@ -1025,33 +1125,40 @@ class VCM(mi.SamplingIntegrator):
                     go_m = smooth & (u < q_m)
                     L_vm += self._merge(si, bsdf, ctx, grid, beta, dvcm, dvm, go_m, t) / q_m
             # ---------------------- continue (eq. 34-36, the part known at scattering)
-            alive, ray, beta, dvcm, dvc, dvm, prev_p = self._scatter(
-                si, bsdf, ctx, r, inner, t >= rr_depth, False, ray, beta, dvcm, dvc, dvm, prev_p)
-            return t + 1, alive, ray, beta, dvcm, dvc, dvm, prev_p, pcg, L_uni, L_conn, L_vm
+            out = self._scatter(v, ctx, r, inner, t >= rr_depth, False, ray, beta, dvcm, dvc,
+                                dvm, prev_p, None, medium if media else None)
+            alive, ray, beta, dvcm, dvc, dvm, prev_p = out[:7]
+            if media:
+                med = (out[7],) + med[1:]
+            return (t + 1, alive, ray, beta, dvcm, dvc, dvm, prev_p, pcg, L_uni, L_conn, L_vm,
+                    *med)
 
         zero = dr.zeros(mi.Spectrum, n_px)
         state = (dr.full(mi.UInt32, 1, n_px), dr.full(mi.Bool, True, n_px), mi.Ray3f(ray0),
                  mi.Spectrum(beta0), mis(f["n_light"] / dr.maximum(cam_pdf_w, 1e-30)),  # eq. 31
                  dr.zeros(mi.Float, n_px), dr.zeros(mi.Float, n_px), mi.Point3f(ray0.o),
                  rng.pcg, mi.Spectrum(zero), mi.Spectrum(zero), mi.Spectrum(zero))
-        out = _loop(state, body, ("t", "active", "ray", "beta", "dvcm", "dvc", "dvm", "prev_p",
-                                  "pcg", "L_uni", "L_conn", "L_vm"), "pmint.vcm.eye_path")
-        L_uni, L_conn, L_vm = out[9:]
+        labels = ("t", "active", "ray", "beta", "dvcm", "dvc", "dvm", "prev_p", "pcg", "L_uni",
+                  "L_conn", "L_vm")
+        if media:
+            state += (medium0,) + ((channel,) if media.spectral else ())
+            labels += ("medium",) + (("channel",) if media.spectral else ())
+        out = _loop(state, body, labels, "pmint.vcm.eye_path")
+        L_uni, L_conn, L_vm = out[9:12]
         layers["unidirectional"] = layers["unidirectional"] + L_uni
         layers["connection"] = layers["connection"] + L_conn
         layers["merging"] = layers["merging"] + L_vm
         dr.eval(layers["unidirectional"], layers["connection"], layers["merging"])
 
-    def _next_event(self, scene, si, bsdf, ctx, rng, beta, dvcm, dvc, smooth):
-        """Connection to a light sample (report eq. 44, 45)."""
-        mis, f, em = self.mis, self._f, self._emitters
-        ds, w_em = scene.sample_emitter_direction(si, rng.next_2d(), True, smooth)
+    def _next_event(self, scene, v: Vertex, ctx, rng, beta, dvcm, dvc, smooth, channel=None):
+        """Connection to a light sample (report eq. 44, 45; media: vcm_media.py)."""
+        mis, f, em, media = self.mis, self._f, self._emitters, self._media
+        si = v.si
+        ds, w_em = scene.sample_emitter_direction(v.interaction() if media else si,
+                                                  rng.next_2d(), not media, smooth)
         ok = smooth & (ds.pdf > 0)
-        wo = si.to_local(ds.d)
-        f_e, pdf_fwd = bsdf.eval_pdf(ctx, si, wo, ok)
-        si_rev = mi.SurfaceInteraction3f(si)
-        si_rev.wi = wo
-        pdf_rev = bsdf.pdf(ctx, si_rev, si.wi, ok & (dvc > 0))    # (dVC = 0 at the first vertex)
+        f_e, pdf_fwd = v.eval_pdf(ctx, ds.d, ok)
+        pdf_rev = v.pdf_rev(ctx, ds.d, ok & (dvc > 0))    # (dVC = 0 at the first vertex)
         kind, pick, pos_pdf, dir_pdf = em.get(em.index(ds.emitter), ok)
         is_area = kind == _AREA
         is_env = kind == _ENV
@@ -1063,49 +1170,76 @@ class VCM(mi.SamplingIntegrator):
                                            dr.select(kind == _DELTA_POS, pick * d2, pick)))
         pdf_emit = dr.select(is_area, pick * pos_pdf * cos_light * dr.inv_pi,
                              dr.select(is_env, ds.pdf * pos_pdf, pick * pos_pdf * dir_pdf))
-        cos_x = dr.abs(dr.dot(si.n, ds.d))
-        w_light = dr.select(ds.delta, 0.0, mis(pdf_fwd / dr.maximum(pdf_direct_w, 1e-30)))
+        cos_x = v.c(ds.d)
+        if media:
+            # The shadow segment's transmittance; T̃ in the pdfs of the techniques that fly it
+            # (the eye path's hit, the light path's vertex x).
+            o = v.origin(ds.d)
+            far = ~dr.isfinite(ds.dist) | (ds.dist >= 0.1 * dr.largest(mi.Float))
+            to = ds.p - o
+            dist = dr.norm(to)
+            d = dr.select(far, ds.d, to / dr.maximum(dist, 1e-30))
+            left = dr.select(far, dr.inf, dr.maximum(dist * (1.0 - 1e-5) - surface_offset(ds.p),
+                                                     0.0))
+            tr, tau = VM.shadow(scene, o, d, left, v.medium_towards(ds.d), rng.pcg, channel, ok,
+                                media.heterogeneous)
+            t_s = VM.tr_mis(tau)
+            pdf_fwd_mis, cos_x = pdf_fwd * t_s, cos_x * t_s
+        else:
+            pdf_fwd_mis = pdf_fwd
+        w_light = dr.select(ds.delta, 0.0, mis(pdf_fwd_mis / dr.maximum(pdf_direct_w, 1e-30)))
         w_cam = mis(pdf_emit * cos_x / dr.maximum(pdf_direct_w * cos_light, 1e-30)) * (
             f["vm"] + dvcm * self.c_vc + dvc * mis(pdf_rev))
         weight = 1.0 / (1.0 + w_light + w_cam)
         value = beta * f_e * w_em * weight
+        if media:
+            value = value * tr
         return dr.select(ok & dr.all(dr.isfinite(value), axis=0), value, 0.0)
 
-    def _connect(self, scene, si, bsdf, ctx, ctx_l, rng, verts, beta, dvcm, dvc,
-                 smooth, t_op, n_verts):
-        """Connection to one light vertex drawn from the cache (report eq. 40, 41)."""
-        mis, f = self.mis, self._f
+    def _connect(self, scene, v: Vertex, ctx, ctx_l, rng, verts, beta, dvcm, dvc,
+                 smooth, t_op, n_verts, channel=None):
+        """Connection to one light vertex drawn from the cache (report eq. 40, 41; media:
+        vcm_media.py)."""
+        mis, f, media = self.mis, self._f, self._media
+        si = v.si
         nv = dr.opaque(mi.UInt32, n_verts)      # opaque: the cache size changes every iteration
         j = dr.minimum(mi.UInt32(rng.next_1d() * mi.Float(nv)), nv - 1)
         ok = mi.Bool(smooth)
-        si_l, rec = verts.interaction(j, ok, ("beta", "dvcm", "dvc", "depth", "bsdf"))
+        extra = ("beta", "dvcm", "dvc", "depth", "bsdf") + (("medium", "sig") if media else ())
+        si_l, rec = verts.interaction(j, ok, extra)
         beta_l, dvcm_l, dvc_l, depth_l = rec["beta"], rec["dvcm"], rec["dvc"], rec["depth"]
+        if media:
+            v_l = VM.light_vertex(si_l, rec, depth_l)
+            depth_l = depth_l & (VM.VOL_BIT - 1)
+        else:
+            v_l = Vertex(si_l, rec["bsdf"])
         if self._transmission:
             depth_l = depth_l & _DEPTH_MASK
         if self.max_depth != -1:
             ok &= t_op + depth_l + 1 <= dr.opaque(mi.UInt32, self.max_depth)
-        d = si_l.p - si.p
+        d = v_l.p - v.p
         d2 = dr.squared_norm(d)
         dist = dr.sqrt(d2)
         ok &= dist > 0
         dirv = d / dist
-        wo_e = si.to_local(dirv)
-        f_e, pdf_e = bsdf.eval_pdf(ctx, si, wo_e, ok)
-        si_er = mi.SurfaceInteraction3f(si)
-        si_er.wi = wo_e
-        pdf_e_rev = bsdf.pdf(ctx, si_er, si.wi, ok & (dvc > 0))   # (only multiplies dVC)
-        bsdf_l = rec["bsdf"]
-        wo_l = si_l.to_local(-dirv)
-        f_l, pdf_l = bsdf_l.eval_pdf(ctx_l, si_l, wo_l, ok)
-        si_lr = mi.SurfaceInteraction3f(si_l)
-        si_lr.wi = wo_l
-        pdf_l_rev = bsdf_l.pdf(ctx_l, si_lr, si_l.wi, ok & (dvc_l > 0))
-        cos_e = dr.abs(dr.dot(si.n, dirv))
-        cos_l = dr.abs(dr.dot(si_l.n, dirv))
+        f_e, pdf_e = v.eval_pdf(ctx, dirv, ok)
+        pdf_e_rev = v.pdf_rev(ctx, dirv, ok & (dvc > 0))   # (only multiplies dVC)
+        f_l, pdf_l = v_l.eval_pdf(ctx_l, -dirv, ok)
+        pdf_l_rev = v_l.pdf_rev(ctx_l, -dirv, ok & (dvc_l > 0))
+        cos_e = v.c(dirv)
+        cos_l = v_l.c(dirv)
         # Nearly in either surface's plane: the shadow ray grazes the surface and misses it
         # (a light vertex inside a closed box connected to an eye vertex outside, on the
         # same face, gave 1e-13); such connections carry a factor cos < 1e-4 anyway.
-        ok &= (cos_e > 1e-4) & (cos_l > 1e-4)
+        if media:
+            ok &= (v.vol | (cos_e > 1e-4)) & (v_l.vol | (cos_l > 1e-4))
+            o, end = v.origin(dirv), v_l.origin(-dirv)
+            tr, tau = VM.shadow(scene, o, dirv, dr.norm(end - o) * (1.0 - 1e-4),
+                                v.medium_towards(dirv), rng.pcg, channel, ok, media.heterogeneous)
+            t_s = VM.tr_mis(tau)
+            cos_e, cos_l = cos_e * t_s, cos_l * t_s
+        else:
+            ok &= (cos_e > 1e-4) & (cos_l > 1e-4)
         d2_u = d2 * f["inv_L2"]
         pdf_e_a = pdf_e * cos_l / d2_u   # the eye sub-path would sample the light vertex
         pdf_l_a = pdf_l * cos_e / d2_u   # the light sub-path would sample the eye vertex
@@ -1115,7 +1249,11 @@ class VCM(mi.SamplingIntegrator):
         scale = dr.opaque(mi.Float, n_verts / self.connections) / f["n_light"]
         value = beta * f_e * f_l * beta_l * (weight * scale / d2)
         ok &= dr.max(value, axis=0) > 0
-        vis = ok & ~scene.ray_test(_ray_between(si, si_l), ok)
+        if media:
+            value = value * tr
+            vis = ok
+        else:
+            vis = ok & ~scene.ray_test(_ray_between(si, si_l), ok)
         return dr.select(vis & dr.all(dr.isfinite(value), axis=0), value, 0.0)
 
     def _merge(self, si, bsdf, ctx, grid, beta, dvcm, dvm, smooth, t_op):

@@ -181,8 +181,10 @@ def _delta_tracking(medium, ray, t_surface, pcg, channel, active):
              dr.zeros(mi.Bool, n), dr.zeros(mi.MediumInteraction3f, n), mi.PCG32(pcg),
              mi.Bool(active))
     # Literal loop state would bake the wavefront's size into the kernel (one compilation
-    # per bounce, measured: ~0.2 s each); evaluated state keeps one kernel.
-    dr.make_opaque(*state)
+    # per bounce, measured: ~0.2 s each); evaluated state keeps one kernel. (Inside a
+    # symbolic loop, vcm's sub-paths, the state is symbolic already and cannot be evaluated.)
+    if not dr.flag(dr.JitFlag.SymbolicScope):
+        dr.make_opaque(*state)
     _, _, w, scattered, out, p2, _ = dr.while_loop(state, lambda *s: s[-1], body,
                                                   label="pmint delta tracking")
     pcg.state, pcg.inc = p2.state, p2.inc
@@ -327,7 +329,8 @@ def _ratio_tracking(medium, ray, t, pcg, channel, active):
 
     state = (mi.Point3f(ray.o), mi.Float(t), dr.full(mi.Spectrum, 1.0, n), mi.PCG32(pcg),
              mi.Bool(active))
-    dr.make_opaque(*state)   # (as in _delta_tracking)
+    if not dr.flag(dr.JitFlag.SymbolicScope):
+        dr.make_opaque(*state)   # (as in _delta_tracking)
     _, _, tr, p2, _ = dr.while_loop(state, lambda *s: s[-1], body, label="pmint ratio tracking")
     pcg.state, pcg.inc = p2.state, p2.inc
     return dr.select(active, tr, 1.0)

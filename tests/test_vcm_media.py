@@ -1,0 +1,120 @@
+"""vcm / bdpt in participating media (issue 14): the unbiased modes (bpt, pt, lt) against
+Mitsuba's volpath, per 2 x 2 block and on the image mean (test_vcm.assert_unbiased: Welch
+z-tests with Holm correction, the reference's variance from independent runs), on a
+fog-filled Cornell box with the camera inside the fog, the same box with heterogeneous fog,
+a null-bounded ball of fog and a dielectric ball filled with an hg medium. Merging modes
+refuse media; stiff media stay finite; scenes without media compile what they compiled.
+"""
+import numpy as np
+import mitsuba as mi
+import pytest
+
+from test_media import fog_box
+from test_vcm import assert_unbiased
+
+
+def T():
+    return mi.ScalarTransform4f()
+
+
+def _ball_of(bsdf: str, phase=None, res=16) -> dict:
+    """The Cornell box with a ball of fog (sigma_t 2, albedo 0.9) bounded by ``bsdf``."""
+    d = mi.cornell_box()
+    fog = {"type": "homogeneous", "id": "fog", "sigma_t": 2.0, "albedo": 0.9}
+    if phase:
+        fog["phase"] = {"type": "hg", "g": phase}
+    d["fog"] = fog
+    d["ball"] = {"type": "sphere", "center": [0.0, -0.45, 0.1], "radius": 0.5,
+                 "bsdf": {"type": bsdf}, "interior": {"type": "ref", "id": "fog"}}
+    for k in ("small-box", "large-box"):
+        d.pop(k, None)
+    d["sensor"]["film"]["width"] = d["sensor"]["film"]["height"] = res
+    d["sensor"]["film"]["rfilter"] = {"type": "box"}
+    return d
+
+
+SCENES = {
+    "fog box": lambda: fog_box(res=16),
+    "heterogeneous fog box": lambda: fog_box(res=16, het=True),
+    "null-bounded ball": lambda: _ball_of("null"),
+    "dielectric ball, hg": lambda: _ball_of("dielectric", phase=0.6),
+}
+DEPTH = 12
+_REF = {}
+
+
+def _volpath_reference(name, runs=16, spp=512):
+    if name not in _REF:
+        scene = mi.load_dict(SCENES[name]())
+        imgs = np.stack([np.array(mi.render(scene, integrator=mi.load_dict(
+            {"type": "volpath", "max_depth": DEPTH}), spp=spp, seed=3000 + i))[..., :3]
+            for i in range(runs)])
+        _REF[name] = (scene, imgs.mean(0), imgs.var(0, ddof=1) / runs, runs - 1)
+    return _REF[name]
+
+
+#: What each mode is tested on. bpt: every scene. pt: not the dielectric ball, whose caustic
+#: on the floor (L S D E) pt reaches only by hitting the light through the glass: rare bright
+#: samples, and blocks that miss them come out low with a small variance (the block test's
+#: premise fails; measured: 26 of 192 blocks low, the image mean right). lt: only the null
+#: ball: it cannot see through the dielectric (a camera-side delta chain, as Mitsuba's
+#: ptracer), and with the camera in the fog its estimate has infinite variance (a vertex at
+#: distance d from the lens contributes ~1/d² in volume measure: ∫ d^-4 d² dd diverges).
+CASES = [("bpt", 128, n) for n in SCENES] + \
+    [("pt", 256, n) for n in ("fog box", "heterogeneous fog box", "null-bounded ball")] + \
+    [("lt", 256, "null-bounded ball")]
+
+
+@pytest.mark.parametrize("mode, iterations, name", CASES)
+def test_unbiased_modes_agree_with_volpath(name, mode, iterations):
+    scene, ref, ref_var, dof = _volpath_reference(name)
+    integ = mi.load_dict({"type": "vcm", "mode": mode, "max_depth": DEPTH})
+    part = integ.render_partial(scene, seed=21, iterations=iterations)
+    assert integ.stats["nonfinite_dropped"] == 0
+    assert_unbiased(part, ref, ref_var, dof, b=2, what=f"{mode} on {name}")
+
+
+@pytest.mark.parametrize("sigma,albedo", [(1e-4, 0.8), (1e3, 0.8), (5.0, 0.0), (5.0, 1.0)])
+def test_stiff_media_stay_finite(sigma, albedo):
+    """Thin haze to nearly opaque fog, pure absorption and pure scattering: finite images,
+    no sample dropped as non-finite (the MIS quantities' T̃ and σ_t factors are clamped:
+    vcm_media.py); thin haze renders like the box without fog, opaque fog hides the walls."""
+    scene = mi.load_dict(fog_box(res=8, sigma=sigma, albedo=albedo))
+    integ = mi.load_dict({"type": "bdpt", "max_depth": 8, "hide_emitters": True})
+    img = np.array(mi.render(scene, integrator=integ, spp=16, seed=3))[..., :3]
+    assert np.isfinite(img).all() and (img >= 0).all()
+    assert integ.stats["nonfinite_dropped"] == 0
+    if sigma == 1e-4:
+        clear = np.array(mi.render(mi.load_dict({**fog_box(res=8), "fog": {
+            "type": "homogeneous", "sigma_t": 1e-9, "albedo": 0.0, "id": "fog"}}),
+            integrator=mi.load_dict({"type": "bdpt", "max_depth": 8, "hide_emitters": True}),
+            spp=16, seed=3))[..., :3]
+        assert img.mean() == pytest.approx(clear.mean(), rel=0.05)
+    if sigma == 1e3:
+        assert img.mean() < 1e-3
+
+
+@pytest.mark.parametrize("het", [False, True], ids=["homogeneous", "heterogeneous"])
+def test_no_kernel_compiled_after_the_first_iteration(het):
+    from render_utils import assert_no_kernels_after_first_iteration
+    import gc
+    gc.collect()    # (as test_media's: instances awaiting collection change virtual calls)
+    scene = mi.load_dict(fog_box(res=8, het=het))
+    assert_no_kernels_after_first_iteration(scene, mi.load_dict({"type": "bdpt"}), 3)
+
+
+@pytest.mark.parametrize("mode", ["vcm", "bpm"])
+def test_merging_modes_refuse_media(mode):
+    scene = mi.load_dict(fog_box(res=8))
+    with pytest.raises(Exception) as err:
+        mi.render(scene, integrator=mi.load_dict({"type": "vcm", "mode": mode}), spp=1)
+    msg = repr(err.value) + repr(err.value.__cause__)
+    assert "fog" in msg and "merging" in msg and "bdpt" in msg, msg
+
+
+def test_no_media_no_change():
+    """A scene without media takes none of vcm_media.py's paths: its light vertices keep
+    their record layout (no medium fields)."""
+    from pmint.integrators.vcm import LightVertices
+    assert "medium" not in LightVertices().records.fields
+    assert "medium" in LightVertices(media=True).records.fields
