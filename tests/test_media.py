@@ -490,16 +490,6 @@ def test_medium_without_emitter_and_heterogeneous_empty_regions():
     assert np.isfinite(img).all() and float(np.abs(img[..., :3]).max()) == 0.0
 
 
-def test_media_refused_by_integrators_that_ignore_them():
-    """vcm's merging modes (its default among them) refuse media; bdpt renders them
-    (test_vcm_media.py)."""
-    scene = mi.load_dict(fog_box(res=8))
-    with pytest.raises(Exception) as err:
-        mi.render(scene, integrator=mi.load_dict({"type": "vcm"}), spp=1)
-    msg = repr(err.value) + repr(err.value.__cause__)
-    assert "fog" in msg and "sppm" in msg, msg
-
-
 # ---------------------------------------------------------------------- analytic single scattering
 @pytest.mark.parametrize("direct", ["emitter", "photons"])
 def test_sppm_single_scattering_matches_quadrature(direct):

@@ -266,13 +266,11 @@ def test_textured_area_emitter_power():
 
 
 def test_media_refusal_names_medium_and_shape_in_every_integrator():
-    """vcm (its default mode merges) refuses media, naming the medium and the shape;
-    photonmapper, sppm, ppm and bdpt render them (their lines of the matrix compare with
-    volpath)."""
+    """Every pmint integrator renders media (their lines of the matrix compare with
+    volpath); the refusal for a plugin that would not names the medium and the shape."""
     scene = mi.load_dict(support.find("homogeneous (interior of a null-bounded shape)").edit(support.emitter_stage()))
     for name in support.INTEGRATORS:
-        if name in support.MEDIA_INTEGRATORS and name not in support.NO_MEDIA:
-            support.check_scene(scene, scene.sensors()[0], name)
-            continue
-        with pytest.raises(support.UnsupportedScene, match=r"medium 'fog' \(homogeneous\).*shape 'ball'"):
-            support.check_scene(scene, scene.sensors()[0], name)
+        assert name in support.MEDIA_INTEGRATORS
+        support.check_scene(scene, scene.sensors()[0], name)
+    with pytest.raises(support.UnsupportedScene, match=r"medium 'fog' \(homogeneous\).*shape 'ball'"):
+        support.check_scene(scene, scene.sensors()[0], "surface-only")

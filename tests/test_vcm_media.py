@@ -2,8 +2,9 @@
 Mitsuba's volpath, per 2 x 2 block and on the image mean (test_vcm.assert_unbiased: Welch
 z-tests with Holm correction, the reference's variance from independent runs), on a
 fog-filled Cornell box with the camera inside the fog, the same box with heterogeneous fog,
-a null-bounded ball of fog and a dielectric ball filled with an hg medium. Merging modes
-refuse media; stiff media stay finite; scenes without media compile what they compiled.
+a null-bounded ball of fog and a dielectric ball filled with an hg medium. The merging modes
+(vcm, bpm: merging at medium vertices in a ball) converge to volpath; stiff media stay
+finite; scenes without media compile what they compiled.
 """
 import numpy as np
 import mitsuba as mi
@@ -33,8 +34,17 @@ def _ball_of(bsdf: str, phase=None, res=16) -> dict:
     return d
 
 
+def _spectral_fog_box(res=16) -> dict:
+    """The fog box with an extinction that varies per channel (free flights sample one
+    channel per sub-path, volpath's spectral MIS does the same with its own weights)."""
+    d = fog_box(res=res)
+    d["fog"]["sigma_t"] = {"type": "rgb", "value": [0.15, 0.3, 0.6]}
+    return d
+
+
 SCENES = {
     "fog box": lambda: fog_box(res=16),
+    "spectral fog box": _spectral_fog_box,
     "heterogeneous fog box": lambda: fog_box(res=16, het=True),
     "null-bounded ball": lambda: _ball_of("null"),
     "dielectric ball, hg": lambda: _ball_of("dielectric", phase=0.6),
@@ -104,12 +114,41 @@ def test_no_kernel_compiled_after_the_first_iteration(het):
 
 
 @pytest.mark.parametrize("mode", ["vcm", "bpm"])
-def test_merging_modes_refuse_media(mode):
-    scene = mi.load_dict(fog_box(res=8))
-    with pytest.raises(Exception) as err:
-        mi.render(scene, integrator=mi.load_dict({"type": "vcm", "mode": mode}), spp=1)
-    msg = repr(err.value) + repr(err.value.__cause__)
-    assert "fog" in msg and "merging" in msg and "bdpt" in msg, msg
+@pytest.mark.parametrize("name", ["fog box", "null-bounded ball"])
+def test_merging_modes_converge_to_volpath(name, mode):
+    """Consistent, not unbiased: the RMSE against volpath falls from 8 to 96 iterations
+    (variance and the radii's bias shrink), and the image mean of 96 agrees within
+    4 standard errors plus 2 % (the support matrix's bias allowance for vcm)."""
+    scene, ref, ref_var, dof = _volpath_reference(name)
+    rmse, part = [], None
+    for n in (8, 96):
+        integ = mi.load_dict({"type": "vcm", "mode": mode, "max_depth": DEPTH})
+        part = integ.render_partial(scene, seed=5, iterations=n)
+        rmse.append(float(np.sqrt(np.mean((part.mean() - ref) ** 2))))
+        assert integ.stats["nonfinite_dropped"] == 0
+        assert integ.stats["initial_volume_radius"] > 0
+    assert rmse[1] < 0.6 * rmse[0], rmse
+    m, v = part.mean(), part.variance()
+    n_px = m.shape[0] * m.shape[1]
+    se = np.sqrt(v.sum(axis=(0, 1)) / n_px ** 2 + ref_var.sum(axis=(0, 1)) / n_px ** 2)
+    got, want = m.mean(axis=(0, 1)), ref.mean(axis=(0, 1))
+    assert np.all(np.abs(got - want) < 4 * se + 0.02 * want), (got, want, se)
+
+
+def test_volume_merging_layer():
+    """bpm's light in the fog box comes from eye-path hits, surface merging and merging at
+    medium vertices; the technique images add up to the image, and a scene without media has
+    no channels for that layer."""
+    props = {"type": "vcm", "mode": "bpm", "max_depth": DEPTH, "techniques": True}
+    img = np.array(mi.render(mi.load_dict(fog_box(res=16)), integrator=mi.load_dict(props),
+                             spp=8, seed=2))
+    layers = [img[..., 3 + 3 * k: 6 + 3 * k] for k in range(5)]
+    assert np.allclose(sum(layers), img[..., :3], rtol=1e-4, atol=1e-6)
+    assert layers[4].mean() > 0.1 * img[..., :3].mean()    # (measured: 0.39)
+    box = mi.cornell_box()
+    box["sensor"]["film"]["width"] = box["sensor"]["film"]["height"] = 8
+    clear = np.array(mi.render(mi.load_dict(box), integrator=mi.load_dict(props), spp=2, seed=2))
+    assert clear.shape[-1] == 3 + 12       # (no medium: no volume_merging channels)
 
 
 def test_no_media_no_change():

@@ -35,14 +35,10 @@ class UnsupportedScene(ValueError):
 
 
 # ---------------------------------------------------------------------- reasons (one each)
-MEDIA = ("participating media are rendered by photonmapper, sppm, ppm, bdpt and vcm's "
-         "modes without merging (integrators/photonmapper_media.py, sppm_media.py, "
-         "vcm_media.py); this integrator would ignore the medium and render a wrong image: "
-         "use one of those or Mitsuba's volpath")
-MEDIA_MERGING = ("vcm's modes 'vcm' and 'bpm' merge, and merging at medium vertices (a 3D "
-                 "kernel, issue 14) is not implemented yet: their images would miss or "
-                 "mis-weight the light the medium scatters. Use bdpt (or vcm with mode 'bpt', "
-                 "'pt' or 'lt'), or sppm/photonmapper for volumetric caustics")
+MEDIA = ("participating media are rendered by photonmapper, sppm, ppm, vcm and bdpt "
+         "(integrators/photonmapper_media.py, sppm_media.py, vcm_media.py); this "
+         "integrator would ignore the medium and render a wrong image: use one of those or "
+         "Mitsuba's volpath")
 CAMERA_ONLY_MEDIUM = ("only camera paths would travel in it (a Mitsuba path carries its "
                       "medium), while the photons that carry the light never enter it. Declare "
                       "the medium the emitters sit in as well: the light shapes' `exterior` (or "
@@ -50,10 +46,9 @@ CAMERA_ONLY_MEDIUM = ("only camera paths would travel in it (a Mitsuba path carr
 PPM_MEDIA = ("ppm's eye pass is fixed, so each pixel keeps one free-flight sample for good: "
              "image and region means are right, but the per-pixel error does not fall with "
              "the iterations (relMSE flat at 0.22 from 5 to 20 s on the fog box); use sppm")
-#: The integrators that render participating media, and those that refuse them.
-MEDIA_INTEGRATORS = ("photonmapper", "sppm", "ppm", "bdpt", "vcm")
-#: ... except vcm in its merging modes (the support matrix's vcm is mode 'vcm').
-NO_MEDIA = ("vcm",)
+#: The integrators that render participating media (all of pmint's since issue 14; the
+#: refusal stays for a plugin that would not).
+MEDIA_INTEGRATORS = ("photonmapper", "sppm", "ppm", "vcm", "bdpt")
 NULL_LOBE = ("its null (pass-through) component is not handled yet by vcm and bdpt: their "
              "sub-paths would treat the pass-through as a scattering vertex (measured today: "
              "mask +1.7 % in vcm; the MIS quantities need the null pass left out, issue 14); "
@@ -106,16 +101,12 @@ def _describe(obj) -> str:
 
 
 # ---------------------------------------------------------------------- the scene checks
-def check_media(scene: mi.Scene, sensor, integrator: str, merging: bool | None = None) -> None:
+def check_media(scene: mi.Scene, sensor, integrator: str) -> None:
     """Refuse any medium a shape (shape groups' too), the sensor or an emitter references,
-    unless ``integrator`` renders media (MEDIA_INTEGRATORS; vcm only when not ``merging``).
-    Those refuse a sensor medium
+    unless ``integrator`` renders media (MEDIA_INTEGRATORS). Those refuse a sensor medium
     that no shape and no emitter references: in Mitsuba a path carries its medium, so only
-    camera paths would travel in it, and the photons that carry the light never enter it.
-    ``merging`` None: the plugin's default mode (vcm's merges)."""
-    if merging is None:
-        merging = integrator == "vcm"
-    if integrator in MEDIA_INTEGRATORS and not (merging and integrator in VCM_FAMILY):
+    camera paths would travel in it, and the photons that carry the light never enter it."""
+    if integrator in MEDIA_INTEGRATORS:
         m = sensor.get_medium() if sensor is not None else None
         if m is not None and len(scene.emitters()) > 0:   # (no emitter: nothing to miss)
             refs = {id(em.get_medium()) for em in scene.emitters()}
@@ -142,8 +133,7 @@ def check_media(scene: mi.Scene, sensor, integrator: str, merging: bool | None =
             refs.append(f"medium {_describe(em.get_medium())} of emitter {_describe(em)}")
     if refs:
         more = f" (and {len(refs) - 1} more)" if len(refs) > 1 else ""
-        why = MEDIA_MERGING if integrator in MEDIA_INTEGRATORS else MEDIA
-        raise UnsupportedScene(f"{integrator}: the scene has {refs[0]}{more}: {why}")
+        raise UnsupportedScene(f"{integrator}: the scene has {refs[0]}{more}: {MEDIA}")
 
 
 def _null_components(bsdf) -> bool:
@@ -190,11 +180,10 @@ def check_sensor(sensor, integrator: str) -> None:
                                f"{VCM_SENSOR}")
 
 
-def check_scene(scene: mi.Scene, sensor, integrator: str, merging: bool | None = None) -> None:
+def check_scene(scene: mi.Scene, sensor, integrator: str) -> None:
     """Everything ``integrator`` refuses in ``scene`` seen by ``sensor``, first found first:
-    raises :class:`UnsupportedScene` (a ValueError) naming the plugin, the object and why.
-    ``merging``: vcm in a mode that merges (refused in media)."""
-    check_media(scene, sensor, integrator, merging)
+    raises :class:`UnsupportedScene` (a ValueError) naming the plugin, the object and why."""
+    check_media(scene, sensor, integrator)
     check_null_lobes(scene, integrator)
     check_sensor(sensor, integrator)
 
@@ -709,18 +698,18 @@ def _build_table() -> list:
           for k, g in (("stratified", "film1"), ("multijitter", "film2"), ("orthogonal", "film3"),
                        ("ldsampler", "film4"))],
         Entry("sampler", "independent", edit=BASE),
-        # ------------------------------------------------------------ media (issue 13): sppm and
-        # ppm render them (compared with volpath); the others refuse them
+        # ------------------------------------------------------------ media (issues 13, 14): every
+        # integrator renders them (compared with volpath)
         Entry("medium", "homogeneous", "interior of a null-bounded shape", edit=_medium("homogeneous"),
-              refused=_r(MEDIA_MERGING, NO_MEDIA), limited=_r(PPM_MEDIA, "ppm"), names=("fog", "homogeneous", "ball"),
+              limited=_r(PPM_MEDIA, "ppm"), names=("fog", "homogeneous", "ball"),
               reference="volpath"),
         Entry("medium", "homogeneous", "sensor medium", edit=_medium("sensor"),
-              refused=_r(MEDIA_MERGING, NO_MEDIA), limited=_r(PPM_MEDIA, "ppm"), names=("fog", "homogeneous", "sensor"),
+              limited=_r(PPM_MEDIA, "ppm"), names=("fog", "homogeneous", "sensor"),
               reference="volpath"),
         Entry("medium", "heterogeneous", "gridvolume, dielectric boundary", edit=_medium("heterogeneous"),
-              refused=_r(MEDIA_MERGING, NO_MEDIA), limited=_r(PPM_MEDIA, "ppm"), names=("fog", "heterogeneous", "ball"),
+              limited=_r(PPM_MEDIA, "ppm"), names=("fog", "heterogeneous", "ball"),
               reference="volpath"),
-        *[Entry("phase", p, "in a homogeneous medium", edit=_medium(p), refused=_r(MEDIA_MERGING, NO_MEDIA),
+        *[Entry("phase", p, "in a homogeneous medium", edit=_medium(p),
                 limited=_r(PPM_MEDIA, "ppm"), names=("fog", "ball"), reference="volpath")
           for p in ("isotropic", "hg", "rayleigh")],
     ]

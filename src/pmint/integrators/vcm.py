@@ -47,9 +47,9 @@ Departures and their reasons (each keeps the estimator unbiased, see the tests):
   actually uses (spheres sample their visible cone): the estimate itself divides by the
   true pdf, so the weights only lose some optimality.
 
-Participating media (modes bpt, pt, lt): integrators/vcm_media.py, with the volume-measure
-pdfs of medium vertices in the MIS quantities (Křivánek et al. 2014); the merging modes
-refuse media for now.
+Participating media: integrators/vcm_media.py, with the volume-measure pdfs of medium
+vertices in the MIS quantities and point-point merging at medium vertices (Křivánek et al.
+2014).
 
 Iterations are independent given (seed, global iteration index): the radius of iteration i
 (1-based) is r_i = r_1 i^((α-1)/2), and the result of a range of iterations is a mergeable
@@ -89,8 +89,9 @@ log = logging.getLogger("pmint")
 
 MODES = ("vcm", "bpt", "bpm", "lt", "pt")
 HEURISTICS = ("power", "balance")
-#: Technique groups: the extra images (AOVs) of ``techniques=true``, in channel order.
-LAYERS = ("light_tracing", "connection", "merging", "unidirectional")
+#: Technique groups: the extra images (AOVs) of ``techniques=true``, in channel order (the
+#: last only in scenes with media).
+LAYERS = ("light_tracing", "connection", "merging", "unidirectional", "volume_merging")
 # Emitter kinds of the emitter table.
 _AREA, _ENV, _DELTA_POS, _DELTA_DIR = 0, 1, 2, 3
 _NO_PIXEL = 0xFFFFFFFF
@@ -113,6 +114,19 @@ def vcm_auto_radius(scene: mi.Scene, n_light: int) -> float:
     if feat.smooth_area <= 0:
         return cap
     return min(cap, math.sqrt(AUTO_RADIUS_PATHS * feat.smooth_area / (math.pi * n_light)))
+
+
+def vcm_auto_volume_radius(scene: mi.Scene, n_light: int) -> float:
+    """r_v1 = (K V / ((4/3) π N_L))^(1/3), K = AUTO_RADIUS_PATHS, V the volume of the scene's
+    bounding box, at most AUTO_RADIUS_MAX times the bounding-sphere radius (the surface
+    rule's counterpart for the ball of merging at medium vertices)."""
+    feat = scene_features(scene)
+    bb = scene.bbox()
+    v = 1.0
+    for i in range(3):
+        v *= max(float(bb.max[i] - bb.min[i]), 1e-6 * max(feat.radius, 1e-30))
+    cap = AUTO_RADIUS_MAX * feat.radius
+    return min(cap, (AUTO_RADIUS_PATHS * v / (4.0 / 3.0 * math.pi * n_light)) ** (1.0 / 3.0))
 
 
 # ---------------------------------------------------------------------- emitters
@@ -388,7 +402,13 @@ class VCM(mi.SamplingIntegrator):
          (Default: 0)
      * - radius_alpha
        - |float|
-       - α in (0, 1) of the schedule r_i = r_1 i^((α-1)/2). (Default: 0.75)
+       - α in (0, 1) of the schedule r_i = r_1 i^((α-1)/2) (at medium vertices
+         r_i = r_1 i^((α-1)/3), the 3D kernel's). (Default: 0.75)
+     * - volume_radius
+       - |float|
+       - Merging radius at medium vertices (a ball) in the first iteration, relative to the
+         scene's bounding-sphere radius; 0 chooses it: a ball that would hold ~0.25 light
+         paths if they filled the scene's bounding box evenly, at most 0.05. (Default: 0)
      * - connections
        - |int|
        - Light vertices each eye vertex connects to (drawn uniformly from the iteration's
@@ -414,8 +434,10 @@ class VCM(mi.SamplingIntegrator):
      * - techniques
        - |bool|
        - Also output one image per technique group, MIS-weighted, as film channels (AOVs)
-         ``light_tracing.R/G/B``, ``connection.*``, ``merging.*``, ``unidirectional.*``
-         (emitter hits and next event estimation); they add up to the image. (Default: false)
+         ``light_tracing.R/G/B``, ``connection.*``, ``merging.*`` (at surfaces),
+         ``unidirectional.*`` (emitter hits and next event estimation),
+         ``volume_merging.*`` (at medium vertices); they add up to the image.
+         (Default: false)
      * - hide_emitters
        - |bool|
        - Hide directly visible emitters. (Default: false)
@@ -424,9 +446,9 @@ class VCM(mi.SamplingIntegrator):
     spot, directional, constant and environment-map emitters, the ``perspective`` sensor
     (pinhole; other sensors are refused). Participating media (``homogeneous``,
     ``heterogeneous``, any phase function, bounded by ``null`` or other surfaces, the sensor
-    inside one or not) in the modes without merging, ``bpt``, ``pt`` and ``lt``: medium
-    vertices on both sub-paths, transmittance on every connection
-    (integrators/vcm_media.py); ``vcm`` and ``bpm`` refuse media for now. The image is developed per pixel with a box
+    inside one or not), in every mode: medium vertices on both sub-paths, transmittance on
+    every connection, merging at medium vertices in a ball of radius ``volume_radius``
+    (integrators/vcm_media.py). The image is developed per pixel with a box
     filter (light tracing splats into the pixel its ray hits), whatever the film's filter.
     :attr:`stats` says what the last render did; :attr:`partial` holds its mergeable result
     (:meth:`render_partial` renders a range of global iterations).
@@ -460,6 +482,7 @@ class VCM(mi.SamplingIntegrator):
         self.light_path_count = p.int("light_path_count", 0, 0)
         self.radius = p.float("radius", 0.0, 0.0)
         self.radius_alpha = p.float("radius_alpha", 0.75, 0.0, 1.0, min_open=True, max_open=True)
+        self.volume_radius = p.float("volume_radius", 0.0, 0.0)
         self.connections = p.int("connections", 1, 1, 64)
         self.merge_rate = p.float("merge_rate", 0.25, 0.0, 1.0, min_open=True)
         self.heuristic = p.choice("heuristic", "power", HEURISTICS)
@@ -491,7 +514,12 @@ class VCM(mi.SamplingIntegrator):
     def aov_names(self):
         if not self.techniques:
             return []
-        return [f"{name}.{c}" for name in LAYERS for c in "RGB"]
+        return [f"{name}.{c}" for name in self._layer_names() for c in "RGB"]
+
+    def _layer_names(self):
+        """The technique groups of the scene rendered last (merging at medium vertices only
+        in media)."""
+        return LAYERS if getattr(self, "_media", False) else LAYERS[:-1]
 
     def render(self, scene: mi.Scene, sensor=0, seed=0, spp: int = 0,
                develop: bool = True, evaluate: bool = True):
@@ -523,13 +551,15 @@ class VCM(mi.SamplingIntegrator):
                              "'perspective' sensor: light tracing and the MIS weights need its "
                              "importance function)")
 
-    def radius_at(self, r1: float, iteration: int) -> float:
-        """r_i = r_1 i^((α-1)/2), iteration i 1-based (the issue's and SmallVCM's schedule)."""
-        return r1 * iteration ** (0.5 * (self.radius_alpha - 1.0))
+    def radius_at(self, r1: float, iteration: int, dim: int = 2) -> float:
+        """r_i = r_1 i^((α-1)/2), iteration i 1-based (the issue's and SmallVCM's schedule);
+        ``dim`` 3: r_1 i^((α-1)/3), the volume kernel's (Knaus & Zwicker 2011: the kernel's
+        measure r^dim shrinks as i^(α-1))."""
+        return r1 * iteration ** ((self.radius_alpha - 1.0) / dim)
 
     # ------------------------------------------------------------------ the loop
     def _run(self, scene, film: Film, seed: int, first: int, n_max: int | None):
-        check_scene(scene, film.sensor, self.NAME, merging=bool(self.c_vm))
+        check_scene(scene, film.sensor, self.NAME)
         self._check_sensor(film.sensor)
         t0 = time.perf_counter()
         deadline = t0 + self.timeout if self.timeout > 0 else None
@@ -549,8 +579,12 @@ class VCM(mi.SamplingIntegrator):
         self._partials = _reads_uv_partials(scene)
         self._transmission = _has_smooth_transmission(scene)
         self._media = scene_media(scene)
+        rv1 = None
         if self._media:
             self._emitter_media = medium_table(emitter_media(scene) + [None])
+            rv1 = (self.volume_radius * feat.radius) if self.volume_radius > 0 else \
+                vcm_auto_volume_radius(scene, n_light)
+        self._table_size_v = None
         nch = dr.size_v(mi.Spectrum)
         acc = {k: dr.zeros(mi.Spectrum, n_px) for k in ("sum", "sq", *LAYERS)}
         for v in acc.values():
@@ -562,11 +596,12 @@ class VCM(mi.SamplingIntegrator):
             t_it = time.perf_counter()
             it = first + done
             r = self.radius_at(r1, it + 1)
+            rv = self.radius_at(rv1, it + 1, 3) if rv1 is not None else None
             if self.c_vm and not warned_precision:
                 warned_precision = check_radius_precision(feat, self.NAME, "merging radius", r)
-            layers = self._iteration(scene, film, seed, it, n_light, r, counts)
+            layers = self._iteration(scene, film, seed, it, n_light, r, counts, rv)
             x = layers["light_tracing"] + layers["connection"] + layers["merging"] + \
-                layers["unidirectional"]
+                layers["unidirectional"] + layers["volume_merging"]
             # One non-finite sample would poison the pixel's sums for good: drop it, count it.
             bad = ~dr.all(dr.isfinite(x), axis=0)
             n_bad = dr.count(bad)
@@ -584,6 +619,8 @@ class VCM(mi.SamplingIntegrator):
             self.stats = {"integrator": self.NAME, "mode": self.mode, "iterations": done,
                           "first_iteration": first, "seed": seed, "light_paths": n_light,
                           "radius": r, "initial_radius": r1, **counts, "time_s": now - t0,
+                          **({"volume_radius": rv, "initial_volume_radius": rv1}
+                             if rv1 is not None and self.c_vm else {}),
                           "iteration_times_s": times, "stopped_by": stopped_by}
             log.info("%s: iteration %d%s, radius %.4g, %.3f s (total %.2f s)", self.NAME, done,
                      "" if n_max is None else f"/{n_max}", r, times[-1], now - t0)
@@ -604,15 +641,16 @@ class VCM(mi.SamplingIntegrator):
             to_np(acc["sum"]), to_np(acc["sq"]), done, [(seed, first, done)],
             {"integrator": self.NAME, "mode": self.mode, "light_paths": n_light,
              "initial_radius": r1, "radius_alpha": self.radius_alpha,
+             **({"initial_volume_radius": rv1} if rv1 is not None and self.c_vm else {}),
              "max_depth": self.max_depth, "rr_depth": self.rr_depth,
              "connections": self.connections, "heuristic": self.heuristic,
              "merge_rate": self.merge_rate,
              "hide_emitters": self.hide_emitters, "shape": shape},
-            {k: to_np(acc[k]) for k in LAYERS})
+            {k: to_np(acc[k]) for k in self._layer_names()})
         self._acc, self._done = acc, done
 
     # ------------------------------------------------------------------ one iteration
-    def _iteration(self, scene, film, seed, it, n_light, r, counts):
+    def _iteration(self, scene, film, seed, it, n_light, r, counts, rv=None):
         n_px = film.n_pixels
         eta = math.pi * r * r * n_light
         # The MIS quantities are in units of the scene radius (dVCM holds area pdfs: length²,
@@ -634,6 +672,17 @@ class VCM(mi.SamplingIntegrator):
             "n_px": dr.opaque(mi.Float, float(n_px)),
             "unit": dr.opaque(mi.Float, self._unit),
         }
+        if rv is not None:
+            # Merging at medium vertices: η_v = (4/3) π r_v³ N_L (volume measure, in units
+            # of the scene radius cubed as every volume pdf of the MIS quantities).
+            eta_v = 4.0 / 3.0 * math.pi * rv ** 3 * n_light
+            eta_vu = eta_v / self._unit ** 3
+            self._f.update({
+                "vm_v": dr.opaque(mi.Float, float(mis(eta_vu)) * self.c_vm),
+                "vc_v": dr.opaque(mi.Float, float(mis(1.0 / eta_vu)) * self.c_vc),
+                "norm_vm_v": dr.opaque(mi.Float, 1.0 / eta_v),
+                "r_v": dr.opaque(mi.Float, rv),
+            })
         layers = {k: dr.zeros(mi.Spectrum, n_px) for k in LAYERS}
         for v in layers.values():
             dr.make_opaque(v)
@@ -642,17 +691,33 @@ class VCM(mi.SamplingIntegrator):
         if self.light_paths and em is not None:
             verts = self._light_pass(scene, film, seed_hash(seed, it, _KEY_LIGHT), n_light,
                                      layers, counts)
-        grid = None
+        grid = self._grid_v = None
         if self.c_vm and len(verts):
             if self._table_size is None:
                 self._table_size = max(2 * len(verts), 1024)
             all_verts = dr.arange(mi.UInt32, len(verts))
-            grid = HashGrid(verts.load(("p",), all_verts)["p"], 2.0 * r,
-                            table_size=self._table_size)
-            # What merging reads, in the grid's order (a cell's vertices are contiguous).
-            merge_fields = ("wi", "n", "p", "beta", "dvcm", "dvm", "depth") + \
-                (("shape",) if self._transmission else ())
-            self._sorted = verts.select(grid.order, merge_fields)
+            rec = verts.load(("p", "depth") if self._media else ("p",), all_verts)
+            surf = all_verts
+            if self._media:
+                # Surface and medium vertices merge apart (a disk and a ball): a grid each.
+                vol = (rec["depth"] & VM.VOL_BIT) != 0
+                surf, vols = dr.compress(~vol), dr.compress(vol)
+                if dr.width(vols):
+                    if self._table_size_v is None:
+                        self._table_size_v = max(2 * dr.width(vols), 1024)
+                    self._grid_v = HashGrid(dr.gather(mi.Point3f, rec["p"], vols), 2.0 * rv,
+                                            table_size=self._table_size_v)
+                    self._sorted_v = verts.select(
+                        dr.gather(mi.UInt32, vols, self._grid_v.order),
+                        ("wi", "p", "beta", "dvcm", "dvm", "depth"))
+            if dr.width(surf):
+                grid = HashGrid(dr.gather(mi.Point3f, rec["p"], surf) if self._media else rec["p"],
+                                2.0 * r, table_size=self._table_size)
+                # What merging reads, in the grid's order (a cell's vertices are contiguous).
+                merge_fields = ("wi", "n", "p", "beta", "dvcm", "dvm", "depth") + \
+                    (("shape",) if self._transmission else ())
+                order = dr.gather(mi.UInt32, surf, grid.order) if self._media else grid.order
+                self._sorted = verts.select(order, merge_fields)
         # (in lt mode too: its eye paths see the emitters directly)
         self._eye_pass(scene, film, seed_hash(seed, it, _KEY_EYE), it, seed, verts, grid, layers)
         counts["light_vertices"] += len(verts)
@@ -884,7 +949,7 @@ class VCM(mi.SamplingIntegrator):
                     pdf_rev = v.pdf_rev(ctx, ds.d, cam & (dvc > 0))
                     cam_pdf_a = w_sens[0] * f["n_px"] * cos_l * f["L2"]
                     w_light = mis(cam_pdf_a / f["n_light"]) * (
-                        f["vm"] + dvcm * self.c_vc + dvc * mis(pdf_rev))
+                        self._fac("vm", v) + dvcm * self.c_vc + dvc * mis(pdf_rev))
                     weight = 1.0 / (1.0 + w_light)
                 value = beta * f_l * w_sens * (weight * f["n_px"] / f["n_light"])
                 if media:
@@ -977,7 +1042,7 @@ class VCM(mi.SamplingIntegrator):
         alive = go & (pdf > 0) & (dr.max(beta_new, axis=0) > 0) & (r.next_1d() < q)
         beta = dr.select(alive, beta_new / dr.maximum(q, 1e-30), beta)
         dvcm_n, dvc_n, dvm_n = self._scatter_update(dvcm, dvc, dvm, pdf, pdf_rev, cos_out,
-                                                    is_delta)
+                                                    is_delta, v)
         out = (alive, dr.select(alive, v.spawn(wo_world), ray), beta,
                dr.select(alive, dvcm_n, dvcm), dr.select(alive, dvc_n, dvc),
                dr.select(alive, dvm_n, dvm), dr.select(alive, v.p, prev_p))
@@ -985,13 +1050,20 @@ class VCM(mi.SamplingIntegrator):
             out += (dr.select(alive, v.medium_towards(wo_world), medium),)
         return out
 
-    def _scatter_update(self, dvcm, dvc, dvm, pdf_fwd, pdf_rev, cos_out, is_delta):
+    def _fac(self, name, v: Vertex):
+        """The merging factor ``name`` ("vm": Mis(η), "vc": Mis(1/η), with the mode
+        switches) of merging at the vertex ``v``: η = π r² N_L at a surface, (4/3) π r_v³
+        N_L at a medium vertex (vcm_media.py)."""
+        f = self._f
+        return dr.select(v.vol, f[name + "_v"], f[name]) if v.media else f[name]
+
+    def _scatter_update(self, dvcm, dvc, dvm, pdf_fwd, pdf_rev, cos_out, is_delta, v):
         """The scattering part of report eq. 34-36 (dVCM takes d²/cos at the next hit), with the
         mode switches; after delta scattering dVCM = 0 and the cosine replaces cos/pdf."""
-        mis, f = self.mis, self._f
+        mis = self.mis
         g = mis(cos_out / dr.maximum(pdf_fwd, 1e-30))
-        dvc_n = g * (dvc * mis(pdf_rev) + dvcm * self.c_vc + f["vm"])
-        dvm_n = g * (dvm * mis(pdf_rev) + dvcm * f["vc"] + 1.0)
+        dvc_n = g * (dvc * mis(pdf_rev) + dvcm * self.c_vc + self._fac("vm", v))
+        dvm_n = g * (dvm * mis(pdf_rev) + dvcm * self._fac("vc", v) + 1.0)
         dvcm_n = mis(1.0 / dr.maximum(pdf_fwd, 1e-30))
         return (dr.select(is_delta, 0.0, dvcm_n),
                 dr.select(is_delta, dvc * mis(cos_out), dvc_n),
@@ -1043,11 +1115,13 @@ class VCM(mi.SamplingIntegrator):
             ch = None
             if media:
                 medium, ch = med[0], (med[1] if media.spectral else mi.UInt32(0))
+                L_vv = med[-1]
                 seg = VM.walk(scene, ray, medium, r.pcg, ch, active, media.heterogeneous)
                 si, vol, ray = seg.si, seg.vol, seg.ray
                 valid = active & (si.is_valid() | vol)
-                beta = dr.select(active, beta * seg.weight *
-                                 dr.select(vol, mi.Spectrum(seg.mei.sigma_s), 1.0), beta)
+                beta = dr.select(active, beta * seg.weight, beta)
+                beta_walk = beta     # (what merging at a medium vertex multiplies: its σ_s is
+                beta = beta * dr.select(vol, mi.Spectrum(seg.mei.sigma_s), 1.0)  # the light's)
                 medium = seg.medium
                 bsdf = si.bsdf(ray)
                 v = Vertex(si, bsdf, vol, seg.mei, medium, VM.sigma_mis(seg.mei, f["unit"]))
@@ -1109,7 +1183,8 @@ class VCM(mi.SamplingIntegrator):
                         L_conn += self._connect(scene, v, ctx, ctx_l, r, verts, beta,
                                                 dvcm, dvc, smooth, t, n_verts, ch)
                 # ---------------------- merging (eq. 38, 39)
-                if self.c_vm and grid is not None:
+                grid_v = self._grid_v if media else None
+                if self.c_vm and (grid is not None or grid_v is not None):
                     # Russian roulette on merging: probability q, weight 1/q (unbiased, the
                     # MIS weights unchanged). q = 1 after a delta bounce (dVCM = 0), where
                     # merging is what reaches S D S paths; merge_rate elsewhere, where
@@ -1123,13 +1198,18 @@ class VCM(mi.SamplingIntegrator):
                     u = u - dr.floor(u)          # a Weyl rotation per vertex: uniform
                     q_m = dr.select(dvcm == 0, 1.0, rate)
                     go_m = smooth & (u < q_m)
-                    L_vm += self._merge(si, bsdf, ctx, grid, beta, dvcm, dvm, go_m, t) / q_m
+                    if grid is not None:
+                        L_vm += self._merge(si, bsdf, ctx, grid, beta, dvcm, dvm,
+                                            (go_m & ~vol) if media else go_m, t) / q_m
+                    if grid_v is not None:
+                        L_vv += self._merge_volume(v, grid_v, beta_walk, dvcm, dvm, go_m & vol,
+                                                   t) / q_m
             # ---------------------- continue (eq. 34-36, the part known at scattering)
             out = self._scatter(v, ctx, r, inner, t >= rr_depth, False, ray, beta, dvcm, dvc,
                                 dvm, prev_p, None, medium if media else None)
             alive, ray, beta, dvcm, dvc, dvm, prev_p = out[:7]
             if media:
-                med = (out[7],) + med[1:]
+                med = (out[7],) + med[1:-1] + (L_vv,)
             return (t + 1, alive, ray, beta, dvcm, dvc, dvm, prev_p, pcg, L_uni, L_conn, L_vm,
                     *med)
 
@@ -1141,14 +1221,17 @@ class VCM(mi.SamplingIntegrator):
         labels = ("t", "active", "ray", "beta", "dvcm", "dvc", "dvm", "prev_p", "pcg", "L_uni",
                   "L_conn", "L_vm")
         if media:
-            state += (medium0,) + ((channel,) if media.spectral else ())
-            labels += ("medium",) + (("channel",) if media.spectral else ())
+            state += (medium0,) + ((channel,) if media.spectral else ()) + (mi.Spectrum(zero),)
+            labels += ("medium",) + (("channel",) if media.spectral else ()) + ("L_vv",)
         out = _loop(state, body, labels, "pmint.vcm.eye_path")
         L_uni, L_conn, L_vm = out[9:12]
         layers["unidirectional"] = layers["unidirectional"] + L_uni
         layers["connection"] = layers["connection"] + L_conn
         layers["merging"] = layers["merging"] + L_vm
-        dr.eval(layers["unidirectional"], layers["connection"], layers["merging"])
+        if media:
+            layers["volume_merging"] = layers["volume_merging"] + out[-1]
+        dr.eval(layers["unidirectional"], layers["connection"], layers["merging"],
+                layers["volume_merging"])
 
     def _next_event(self, scene, v: Vertex, ctx, rng, beta, dvcm, dvc, smooth, channel=None):
         """Connection to a light sample (report eq. 44, 45; media: vcm_media.py)."""
@@ -1189,7 +1272,7 @@ class VCM(mi.SamplingIntegrator):
             pdf_fwd_mis = pdf_fwd
         w_light = dr.select(ds.delta, 0.0, mis(pdf_fwd_mis / dr.maximum(pdf_direct_w, 1e-30)))
         w_cam = mis(pdf_emit * cos_x / dr.maximum(pdf_direct_w * cos_light, 1e-30)) * (
-            f["vm"] + dvcm * self.c_vc + dvc * mis(pdf_rev))
+            self._fac("vm", v) + dvcm * self.c_vc + dvc * mis(pdf_rev))
         weight = 1.0 / (1.0 + w_light + w_cam)
         value = beta * f_e * w_em * weight
         if media:
@@ -1243,8 +1326,8 @@ class VCM(mi.SamplingIntegrator):
         d2_u = d2 * f["inv_L2"]
         pdf_e_a = pdf_e * cos_l / d2_u   # the eye sub-path would sample the light vertex
         pdf_l_a = pdf_l * cos_e / d2_u   # the light sub-path would sample the eye vertex
-        w_light = mis(pdf_e_a) * (f["vm"] + dvcm_l + dvc_l * mis(pdf_l_rev))
-        w_cam = mis(pdf_l_a) * (f["vm"] + dvcm + dvc * mis(pdf_e_rev))
+        w_light = mis(pdf_e_a) * (self._fac("vm", v_l) + dvcm_l + dvc_l * mis(pdf_l_rev))
+        w_cam = mis(pdf_l_a) * (self._fac("vm", v) + dvcm + dvc * mis(pdf_e_rev))
         weight = 1.0 / (1.0 + w_light + w_cam)
         scale = dr.opaque(mi.Float, n_verts / self.connections) / f["n_light"]
         value = beta * f_e * f_l * beta_l * (weight * scale / d2)
@@ -1329,6 +1412,33 @@ class VCM(mi.SamplingIntegrator):
         value = beta * acc * f["norm_vm"]
         return dr.select(smooth & dr.all(dr.isfinite(value), axis=0), value, 0.0)
 
+    def _merge_volume(self, v: Vertex, grid, beta, dvcm, dvm, go, t_op):
+        """Vertex merging at medium vertices with the light sub-paths' medium vertices within
+        r_v: a ball kernel, 1 / ((4/3) π r_v³ N_L), the point-point estimate of Křivánek et al.
+        2014 (their sec. 5, "P-P"), with the weights of report eq. 38, 39 and η_v in place of
+        η (:meth:`_fac`). A light vertex's β holds σ_s at its collision (its stored flux is
+        the scattered one, as a volume photon's); ``beta``, the eye sub-path's, must not."""
+        mis, f, s = self.mis, self._f, self._sorted_v
+        limit = None if self.max_depth == -1 else dr.opaque(mi.UInt32, self.max_depth) - t_op
+        pctx = VM.phase_context()
+
+        def term(i, d2, mask):
+            rec = s.load(("wi", "p", "beta", "dvcm", "dvm", "depth"), i, mask)
+            wi_l = rec["wi"]
+            ok = mi.Bool(mask)
+            if limit is not None:
+                ok &= (rec["depth"] & _DEPTH_MASK & (VM.VOL_BIT - 1)) <= limit
+            f_e, pdf_e = v.phase.eval_pdf(pctx, v.mei, wi_l, ok)
+            pdf_e_rev = v.phase_rev(wi_l, ok & (dvm > 0))
+            w_light = rec["dvcm"] * f["vc_v"] + rec["dvm"] * mis(pdf_e)
+            w_cam = dvcm * f["vc_v"] + dvm * mis(pdf_e_rev)
+            value = f_e * rec["beta"] / (1.0 + w_light + w_cam)
+            return dr.select(ok & dr.all(dr.isfinite(value), axis=0), value, 0.0)
+
+        acc, _ = grid.range_query(v.p, f["r_v"], term, mi.Spectrum(0.0), go, sorted_index=True)
+        value = beta * acc * f["norm_vm_v"]
+        return dr.select(go & dr.all(dr.isfinite(value), axis=0), value, 0.0)
+
     # ------------------------------------------------------------------ output
     def _develop(self, film: Film, acc=None, done=None) -> mi.TensorXf:
         """Per-pixel means (and technique layers) through the film with a box filter."""
@@ -1348,7 +1458,7 @@ class VCM(mi.SamplingIntegrator):
             ch.append(mi.Float(1.0))
         ch.append(mi.Float(1.0))
         if self.techniques:
-            for k in LAYERS:
+            for k in self._layer_names():
                 ch.extend(_rgb(acc[k] * inv))
         block.put(pos, ch)
         f.put_block(block)

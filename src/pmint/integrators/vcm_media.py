@@ -222,10 +222,10 @@ class Vertex:
         si_r.wi = self.si.to_local(d)
         pdf = self.bsdf.pdf(ctx, si_r, self.si.wi, self._surf(active))
         if self.media:
-            pdf = dr.select(self.vol, self._phase_rev(d, active & self.vol), pdf)
+            pdf = dr.select(self.vol, self.phase_rev(d, active & self.vol), pdf)
         return pdf
 
-    def _phase_rev(self, d, active):
+    def phase_rev(self, d, active):
         mei_r = mi.MediumInteraction3f(self.mei)
         mei_r.wi = d
         _, pv = self.phase.eval_pdf(phase_context(), mei_r, self.mei.wi, active)
@@ -245,7 +245,7 @@ class Vertex:
         if self.media:
             vol = active & self.vol
             wo_v, w_v, pdf_v = self.phase.sample(phase_context(), self.mei, u1, u2, vol)
-            pdf_rev = dr.select(self.vol, self._phase_rev(wo_v, vol), pdf_rev)
+            pdf_rev = dr.select(self.vol, self.phase_rev(wo_v, vol), pdf_rev)
             wo, w = dr.select(self.vol, wo_v, wo), dr.select(self.vol, w_v, w)
             pdf = dr.select(self.vol, pdf_v, pdf)
             is_delta &= ~self.vol
