@@ -1,4 +1,4 @@
-"""Participating media (issue 13): what media cost, and what surface-only scenes do not pay.
+"""Participating media (issues 13, 14): what media cost, and what surface-only scenes do not pay.
 
 Run:  python bench/bench_media.py [--baseline REV] [--rounds 3] [--seconds 10]
                                   [--surface-scenes cornell-box,cornell-box-spheres]
@@ -13,8 +13,10 @@ Run:  python bench/bench_media.py [--baseline REV] [--rounds 3] [--seconds 10]
    (Dr.Jit's kernel history): the same count and a ratio near 1 say the media code is left
    out. Without ``--baseline`` only this checkout is timed.
    The same for one ``photonmapper`` render (its maps and one camera sample per pixel).
-2. **Media at equal time**: ``volpath``, ``photonmapper``, ``sppm`` and ``ppm`` on the media scenes for
-   ``--seconds`` each (``pmint.compare.compare``, its CSV and plots under
+   (``vcm`` and ``bdpt``: ``bench/bench_speed.py --baseline REV`` times their iteration
+   with REV's vcm.py in the same process.)
+2. **Media at equal time**: ``volpath``, ``photonmapper``, ``sppm``, ``ppm``, ``bdpt`` and
+   ``vcm`` on the media scenes for ``--seconds`` each (``pmint.compare.compare``, its CSV and plots under
    ``out/bench_media/``), RMSE against the scene's volpath reference; the ratio is
    volpath's RMSE over the integrator's (above 1: it wins).
 """
@@ -109,7 +111,7 @@ def media_equal_time(scenes, seconds: float) -> None:
     print("| scene | integrator | spp / iterations | RMSE | volpath RMSE / RMSE |")
     print("|---|---|---|---|---|")
     for name in scenes:
-        rows = compare(name, ["volpath", "photonmapper", "sppm", "ppm"], times=[seconds],
+        rows = compare(name, ["volpath", "photonmapper", "sppm", "ppm", "bdpt", "vcm"], times=[seconds],
                        out_dir=os.path.join(ROOT, "out", "bench_media", name), verbose=False)
         base = next(float(r["rmse"]) for r in rows if r["integrator"] == "volpath")
         for r in rows:

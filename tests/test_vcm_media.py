@@ -84,21 +84,31 @@ def test_unbiased_modes_agree_with_volpath(name, mode, iterations):
     assert_unbiased(part, ref, ref_var, dof, b=2, what=f"{mode} on {name}")
 
 
-@pytest.mark.parametrize("sigma,albedo", [(1e-4, 0.8), (1e3, 0.8), (5.0, 0.0), (5.0, 1.0)])
-def test_stiff_media_stay_finite(sigma, albedo):
-    """Thin haze to nearly opaque fog, pure absorption and pure scattering: finite images,
-    no sample dropped as non-finite (the MIS quantities' T̃ and σ_t factors are clamped:
-    vcm_media.py); thin haze renders like the box without fog, opaque fog hides the walls."""
-    scene = mi.load_dict(fog_box(res=8, sigma=sigma, albedo=albedo))
-    integ = mi.load_dict({"type": "bdpt", "max_depth": 8, "hide_emitters": True})
-    img = np.array(mi.render(scene, integrator=integ, spp=16, seed=3))[..., :3]
+@pytest.mark.parametrize("plugin", ["bdpt", "vcm"])
+@pytest.mark.parametrize("sigma,albedo", [(1e-4, 0.8), (1e3, 0.8), (5.0, 0.0), (5.0, 1.0),
+                                          ("empty half", 0.8)])
+def test_stiff_media_stay_finite(sigma, albedo, plugin):
+    """Thin haze to nearly opaque fog, pure absorption, pure scattering, and a heterogeneous
+    fog that is empty in half the box: finite images, no sample dropped as non-finite (the
+    MIS quantities' T̃ and σ_t factors are clamped: vcm_media.py; dVCM with σ_t 1e3 would
+    span e^±2000 otherwise); thin haze renders like the box without fog, opaque fog hides
+    the walls."""
+    props = {"type": plugin, "max_depth": 8, "hide_emitters": True}
+    if sigma == "empty half":
+        d = fog_box(res=8, het=True)
+        g = np.full((8, 8, 8, 1), 1.0, dtype=np.float32)
+        g[:, :, :4] = 0.0
+        d["fog"]["sigma_t"]["grid"] = mi.VolumeGrid(g)
+    else:
+        d = fog_box(res=8, sigma=sigma, albedo=albedo)
+    integ = mi.load_dict(props)
+    img = np.array(mi.render(mi.load_dict(d), integrator=integ, spp=16, seed=3))[..., :3]
     assert np.isfinite(img).all() and (img >= 0).all()
     assert integ.stats["nonfinite_dropped"] == 0
     if sigma == 1e-4:
         clear = np.array(mi.render(mi.load_dict({**fog_box(res=8), "fog": {
             "type": "homogeneous", "sigma_t": 1e-9, "albedo": 0.0, "id": "fog"}}),
-            integrator=mi.load_dict({"type": "bdpt", "max_depth": 8, "hide_emitters": True}),
-            spp=16, seed=3))[..., :3]
+            integrator=mi.load_dict(props), spp=16, seed=3))[..., :3]
         assert img.mean() == pytest.approx(clear.mean(), rel=0.05)
     if sigma == 1e3:
         assert img.mean() < 1e-3
@@ -157,3 +167,51 @@ def test_no_media_no_change():
     from pmint.integrators.vcm import LightVertices
     assert "medium" not in LightVertices().records.fields
     assert "medium" in LightVertices(media=True).records.fields
+
+
+@pytest.mark.parametrize("mode", ["bpt", "vcm"])
+def test_furnace_medium_sphere_of_albedo_one(mode):
+    """A null-bounded sphere of albedo-1 medium under a constant environment of radiance 1:
+    every pixel sees radiance 1 (energy is conserved; light paths start on the environment's
+    disk in vacuum and enter the ball through its null boundary)."""
+    d = {"type": "scene",
+         "fog": {"type": "homogeneous", "id": "fog", "sigma_t": 2.0, "albedo": 1.0},
+         "ball": {"type": "sphere", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "fog"}},
+         "env": {"type": "constant", "radiance": 1.0},
+         "sensor": {"type": "perspective", "fov": 30,
+                    "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
+                    "film": {"type": "hdrfilm", "width": 12, "height": 12, "rfilter": {"type": "box"}}}}
+    integ = mi.load_dict({"type": "vcm", "mode": mode, "max_depth": -1})
+    part = integ.render_partial(mi.load_dict(d), seed=1, iterations=64)
+    m, v = part.mean(), part.variance()
+    assert np.isfinite(m).all() and integ.stats["nonfinite_dropped"] == 0
+    se = np.sqrt(v.sum()) / m.size
+    assert abs(m.mean() - 1.0) < 4 * se + (0.01 if mode == "vcm" else 0.0), (m.mean(), se)
+
+
+def test_medium_without_emitter_is_black():
+    d = fog_box(res=8)
+    d.pop("light")
+    img = np.array(mi.render(mi.load_dict(d), integrator=mi.load_dict({"type": "vcm"}), spp=2))
+    assert np.isfinite(img).all() and float(np.abs(img).max()) == 0.0
+
+
+def test_point_light_in_an_unbounded_medium_without_shapes():
+    """No shape at all: bdpt renders it (against volpath's image mean); the merging modes,
+    with no scene size to choose a radius from, ask for one by name."""
+    from test_media import _infinite
+    # (the light off the camera: at the camera's own position the image is infinite, the
+    # single-scattering integral of I/t² diverging at t = 0)
+    scene = _infinite({"type": "homogeneous", "id": "fog", "sigma_t": 1.0, "albedo": 0.5},
+                      light={"type": "point", "position": [0.3, 0.2, 2.0], "intensity": 1.0,
+                             "medium": {"type": "ref", "id": "fog"}})
+    part = mi.load_dict({"type": "bdpt", "max_depth": 8}).render_partial(scene, seed=2,
+                                                                         iterations=256)
+    ref = np.stack([np.array(mi.render(scene, integrator=mi.load_dict(
+        {"type": "volpath", "max_depth": 8}), spp=1024, seed=s)) for s in range(8)])
+    se = np.sqrt(part.variance().sum() / part.mean().size ** 2 +
+                 ref.mean(axis=(1, 2, 3)).var(ddof=1) / len(ref))
+    assert abs(part.mean().mean() - ref.mean()) < 4 * se, (part.mean().mean(), ref.mean(), se)
+    with pytest.raises(Exception) as err:
+        mi.render(scene, integrator=mi.load_dict({"type": "vcm"}), spp=1)
+    assert "volume_radius" in repr(err.value) + repr(err.value.__cause__)

@@ -579,11 +579,18 @@ class VCM(mi.SamplingIntegrator):
         self._partials = _reads_uv_partials(scene)
         self._transmission = _has_smooth_transmission(scene)
         self._media = scene_media(scene)
+        self._center = mi.ScalarPoint3f(feat.center)
         rv1 = None
         if self._media:
             self._emitter_media = medium_table(emitter_media(scene) + [None])
-            rv1 = (self.volume_radius * feat.radius) if self.volume_radius > 0 else \
-                vcm_auto_volume_radius(scene, n_light)
+            if self.c_vm:
+                rv1 = (self.volume_radius * feat.radius) if self.volume_radius > 0 else \
+                    vcm_auto_volume_radius(scene, n_light)
+                if not rv1 > 0:
+                    raise ValueError(
+                        f"{self.NAME}: the scene has no size to choose a merging radius from "
+                        "(no shape: a light in an unbounded medium): set 'volume_radius' and "
+                        "'radius' (relative to a scene radius of 1), or use mode 'bpt'")
         self._table_size_v = None
         nch = dr.size_v(mi.Spectrum)
         acc = {k: dr.zeros(mi.Spectrum, n_px) for k in ("sum", "sq", *LAYERS)}
@@ -657,14 +664,20 @@ class VCM(mi.SamplingIntegrator):
         # squared again by the power heuristic): in world units a scene of size 1e4 gave
         # terms of 1e32 and their inverses flushed to zero in float32.
         eta_u = eta / self._unit ** 2
+        if eta <= 0 and self.c_vm:
+            raise ValueError(f"{self.NAME}: the scene has no size to choose a merging radius "
+                             "from (no shape): set 'radius' (relative to a scene radius of 1), "
+                             "or use mode 'bpt'")
+        # (no merging and no radius, a scene without shapes: the factors only dVM reads)
+        inv_eta_u = 1.0 / eta_u if eta > 0 else 0.0
         mis = self.mis
         # The report's (and SmallVCM's) misVmWeightFactor and misVcWeightFactor, with the modes'
         # switches; opaque: they change every iteration.
         self._f = {
             "vm": dr.opaque(mi.Float, float(mis(eta_u)) * self.c_vm),
-            "vc": dr.opaque(mi.Float, float(mis(1.0 / eta_u)) * self.c_vc),
-            "hit_vm": dr.opaque(mi.Float, float(mis(1.0 / eta_u))),
-            "norm_vm": dr.opaque(mi.Float, 1.0 / eta),          # the estimate's, in world units
+            "vc": dr.opaque(mi.Float, float(mis(inv_eta_u)) * self.c_vc),
+            "hit_vm": dr.opaque(mi.Float, float(mis(inv_eta_u))),
+            "norm_vm": dr.opaque(mi.Float, 1.0 / eta if eta > 0 else 0.0),   # (world units)
             "inv_L2": dr.opaque(mi.Float, 1.0 / self._unit ** 2),
             "L2": dr.opaque(mi.Float, self._unit ** 2),
             "r": dr.opaque(mi.Float, r),
@@ -683,6 +696,9 @@ class VCM(mi.SamplingIntegrator):
                 "norm_vm_v": dr.opaque(mi.Float, 1.0 / eta_v),
                 "r_v": dr.opaque(mi.Float, rv),
             })
+        elif self._media:
+            # No merging (bpt, pt, lt): its factors vanish (vc only enters dVM, unused then).
+            self._f.update({"vm_v": dr.opaque(mi.Float, 0.0), "vc_v": dr.opaque(mi.Float, 0.0)})
         layers = {k: dr.zeros(mi.Spectrum, n_px) for k in LAYERS}
         for v in layers.values():
             dr.make_opaque(v)
@@ -700,8 +716,11 @@ class VCM(mi.SamplingIntegrator):
             surf = all_verts
             if self._media:
                 # Surface and medium vertices merge apart (a disk and a ball): a grid each.
+                # The ball's only within VM.MERGE_REACH scene radii of the scene (a sub-path
+                # in haze collides ~1e4 units away: the grid could not span that).
                 vol = (rec["depth"] & VM.VOL_BIT) != 0
-                surf, vols = dr.compress(~vol), dr.compress(vol)
+                surf = dr.compress(~vol)
+                vols = dr.compress(vol & self._mergeable(rec["p"]))
                 if dr.width(vols):
                     if self._table_size_v is None:
                         self._table_size_v = max(2 * dr.width(vols), 1024)
@@ -1412,6 +1431,11 @@ class VCM(mi.SamplingIntegrator):
         value = beta * acc * f["norm_vm"]
         return dr.select(smooth & dr.all(dr.isfinite(value), axis=0), value, 0.0)
 
+    def _mergeable(self, p) -> mi.Bool:
+        """Medium vertices that merge: within VM.MERGE_REACH scene radii of the centre."""
+        c = mi.Point3f(self._center)
+        return dr.squared_norm(p - c) < dr.opaque(mi.Float, (VM.MERGE_REACH * self._unit) ** 2)
+
     def _merge_volume(self, v: Vertex, grid, beta, dvcm, dvm, go, t_op):
         """Vertex merging at medium vertices with the light sub-paths' medium vertices within
         r_v: a ball kernel, 1 / ((4/3) π r_v³ N_L), the point-point estimate of Křivánek et al.
@@ -1435,6 +1459,7 @@ class VCM(mi.SamplingIntegrator):
             value = f_e * rec["beta"] / (1.0 + w_light + w_cam)
             return dr.select(ok & dr.all(dr.isfinite(value), axis=0), value, 0.0)
 
+        go = go & self._mergeable(v.p)
         acc, _ = grid.range_query(v.p, f["r_v"], term, mi.Spectrum(0.0), go, sorted_index=True)
         value = beta * acc * f["norm_vm_v"]
         return dr.select(go & dr.all(dr.isfinite(value), axis=0), value, 0.0)

@@ -65,6 +65,11 @@ from ..util import channel_mean
 #: MIS quantities (module docstring): (1e-6)^-2 and 1e6^2 keep dVCM's squares below 1e30.
 TR_MIN = 1e-6
 SIGMA_RANGE = (1e-6, 1e6)
+#: Medium vertices merge only within this many scene radii of the scene's centre (vcm's
+#: ball grid could not span sub-paths that collide ~1e4 radii away in haze; the MIS weights
+#: still count merging there: a bias of the order of the light scattered back from beyond
+#: 1e3 radii, which transmittance and 1/d² make negligible).
+MERGE_REACH = 1e3
 #: In a media scene, bit 30 of a light vertex's ``depth`` field: a medium vertex.
 VOL_BIT = 0x40000000
 #: BSDF lobes other than null: a surface with none of them only bounds a medium.
