@@ -429,17 +429,22 @@ def test_volume_error_falls_with_iterations():
     assert rmse[1] < 0.7 * rmse[0], rmse
 
 
+def furnace_ball() -> dict:
+    """A null-bounded sphere of albedo-1 medium under a constant environment of radiance 1
+    (every pixel sees radiance 1)."""
+    return {"type": "scene",
+            "fog": {"type": "homogeneous", "id": "fog", "sigma_t": 2.0, "albedo": 1.0},
+            "ball": {"type": "sphere", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "fog"}},
+            "env": {"type": "constant", "radiance": 1.0},
+            "sensor": {"type": "perspective", "fov": 30,
+                       "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
+                       "film": {"type": "hdrfilm", "width": 12, "height": 12, "rfilter": {"type": "box"}}}}
+
+
 def test_furnace_medium_sphere_of_albedo_one():
     """A null-bounded sphere of albedo-1 medium under a constant environment: every pixel
     sees the environment's radiance (energy is conserved), in both radius modes."""
-    d = {"type": "scene",
-         "fog": {"type": "homogeneous", "id": "fog", "sigma_t": 2.0, "albedo": 1.0},
-         "ball": {"type": "sphere", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "fog"}},
-         "env": {"type": "constant", "radiance": 1.0},
-         "sensor": {"type": "perspective", "fov": 30,
-                    "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
-                    "film": {"type": "hdrfilm", "width": 12, "height": 12, "rfilter": {"type": "box"}}}}
-    scene = mi.load_dict(d)
+    scene = mi.load_dict(furnace_ball())
     integ = mi.load_dict({"type": "photonmapper", "volume_photons": 200_000})
     img = np.array(mi.render(scene, integrator=integ, spp=2, seed=1))[..., :3]
     assert np.isfinite(img).all()

@@ -14,10 +14,6 @@ from test_media import fog_box
 from test_vcm import assert_unbiased
 
 
-def T():
-    return mi.ScalarTransform4f()
-
-
 def _ball_of(bsdf: str, phase=None, res=16) -> dict:
     """The Cornell box with a ball of fog (sigma_t 2, albedo 0.9) bounded by ``bsdf``."""
     d = mi.cornell_box()
@@ -174,15 +170,9 @@ def test_furnace_medium_sphere_of_albedo_one(mode):
     """A null-bounded sphere of albedo-1 medium under a constant environment of radiance 1:
     every pixel sees radiance 1 (energy is conserved; light paths start on the environment's
     disk in vacuum and enter the ball through its null boundary)."""
-    d = {"type": "scene",
-         "fog": {"type": "homogeneous", "id": "fog", "sigma_t": 2.0, "albedo": 1.0},
-         "ball": {"type": "sphere", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "fog"}},
-         "env": {"type": "constant", "radiance": 1.0},
-         "sensor": {"type": "perspective", "fov": 30,
-                    "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
-                    "film": {"type": "hdrfilm", "width": 12, "height": 12, "rfilter": {"type": "box"}}}}
+    from test_media import furnace_ball
     integ = mi.load_dict({"type": "vcm", "mode": mode, "max_depth": -1})
-    part = integ.render_partial(mi.load_dict(d), seed=1, iterations=64)
+    part = integ.render_partial(mi.load_dict(furnace_ball()), seed=1, iterations=64)
     m, v = part.mean(), part.variance()
     assert np.isfinite(m).all() and integ.stats["nonfinite_dropped"] == 0
     se = np.sqrt(v.sum()) / m.size
