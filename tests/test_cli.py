@@ -123,14 +123,15 @@ def test_bad_names(tmp_path, capsys):
 
 
 def test_refused_scene_feature_is_a_clean_error(tmp_path, capsys):
-    """An integrator that does not handle a scene feature (media in vcm, bdpt): exit status
-    2 and its refusal on stderr, naming the medium and what to use instead; sppm renders
-    the scene."""
+    """An integrator that does not handle a scene feature (point-plane's orthographic sensor
+    in vcm, bdpt): exit status 2 and its refusal on stderr, naming the sensor and what to
+    use instead; sppm renders the scene."""
     for name in ("vcm", "bdpt"):
-        rc, _, err = _main(capsys, "render", "fog-cornell-box", "--res", "8", "--integrator", name,
+        rc, _, err = _main(capsys, "render", "point-plane", "--res", "8", "--integrator", name,
                            "-o", tmp_path / f"{name}.exr")
-        assert rc == 2 and "medium 'fog'" in err and "sppm" in err and "Traceback" not in err, err
-    rc, _, err = _main(capsys, "render", "fog-cornell-box", "--res", "8", "--param",
+        assert rc == 2 and "sensor" in err and "orthographic" in err.lower() and \
+            "Traceback" not in err, err
+    rc, _, err = _main(capsys, "render", "point-plane", "--res", "8", "--integrator", "sppm", "--param",
                        "photon_count=5000", "--param", "iterations=1", "-o", tmp_path / "s.exr")
     assert rc == 0 and (tmp_path / "s.exr").exists(), err
 

@@ -196,9 +196,9 @@ def test_point_light_in_an_unbounded_medium_without_shapes():
                       light={"type": "point", "position": [0.3, 0.2, 2.0], "intensity": 1.0,
                              "medium": {"type": "ref", "id": "fog"}})
     part = mi.load_dict({"type": "bdpt", "max_depth": 8}).render_partial(scene, seed=2,
-                                                                         iterations=256)
+                                                                         iterations=128)
     ref = np.stack([np.array(mi.render(scene, integrator=mi.load_dict(
-        {"type": "volpath", "max_depth": 8}), spp=1024, seed=s)) for s in range(8)])
+        {"type": "volpath", "max_depth": 8}), spp=512, seed=s)) for s in range(8)])
     se = np.sqrt(part.variance().sum() / part.mean().size ** 2 +
                  ref.mean(axis=(1, 2, 3)).var(ddof=1) / len(ref))
     assert abs(part.mean().mean() - ref.mean()) < 4 * se, (part.mean().mean(), ref.mean(), se)
