@@ -190,3 +190,43 @@ def test_sample_lobes_leaves_out_the_null_component():
                          mi.Point2f(rng.next_float32(), rng.next_float32()), True, True)
     R = 1.0 - float(dr.mean(thin.eval_null_transmission(si)[0])[0])
     assert abs(float(dr.mean(w[0])[0]) - R) < 1e-3
+
+
+def test_lambertian_photon_sums_match_per_photon_evaluation():
+    """estimators.photon_term's shortcut for Lambertian BSDFs (f_r evaluated once per query,
+    not once per photon) sums what the per-photon evaluation sums, on a box with plain,
+    two-sided, textured and blended diffuse BSDFs beside a rough plastic (not diffuse-only:
+    evaluated per photon either way); a diffuse-only BSDF whose value depends on the
+    directions (a normal map) turns the shortcut off for the scene."""
+    from pmint.estimators import photon_radiance
+    from pmint.search.grid import HashGrid
+    from pmint.tracing.photons import trace_photons
+    from pmint.tracing.transport import scene_lobes
+    d = mi.cornell_box()
+    d["white"] = {"type": "twosided", "id": "white", "bsdf": {
+        "type": "diffuse", "reflectance": {"type": "checkerboard"}}}
+    d["green"] = {"type": "blendbsdf", "id": "green", "weight": 0.3,
+                  "bsdf_0": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.1, 0.6, 0.1]}},
+                  "bsdf_1": {"type": "diffuse"}}
+    d["large-box"]["bsdf"] = {"type": "roughplastic", "alpha": 0.3}
+    d["sensor"]["film"]["width"] = d["sensor"]["film"]["height"] = 24
+    scene = mi.load_dict(d)
+    assert scene_lobes(scene).lambertian
+    pm = trace_photons(scene, 50_000, seed=3)
+    grid = HashGrid(pm.position, 0.1)
+    sensor = scene.sensors()[0]
+    n = 24 * 24
+    idx = dr.arange(mi.UInt32, n)
+    uv = mi.Point2f((mi.Float(idx % 24) + 0.5) / 24, (mi.Float(idx // 24) + 0.5) / 24)
+    ray, _ = sensor.sample_ray(0.0, 0.5, uv, mi.Point2f(0.5))
+    si = scene.ray_intersect(ray)
+    ok = si.is_valid()
+    a, ca = photon_radiance(pm, grid, si, si.bsdf(), 0.1, active=ok, lambertian=False)
+    b, cb = photon_radiance(pm, grid, si, si.bsdf(), 0.1, active=ok, lambertian=True)
+    a, b = np.array(a), np.array(b)
+    assert np.array_equal(np.array(ca), np.array(cb)) and a.max() > 0
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-7 * a.max())
+    d["white"] = {"type": "normalmap", "id": "white", "bsdf": {"type": "diffuse"},
+                  "normalmap": {"type": "bitmap", "raw": True, "bitmap": mi.Bitmap(
+                      np.full((2, 2, 3), [0.6, 0.5, 0.9], dtype=np.float32))}}
+    assert not scene_lobes(mi.load_dict(d)).lambertian

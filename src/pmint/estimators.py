@@ -21,7 +21,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .tracing.records import unpack_depth, unpack_normal
-from .tracing.transport import has_smooth_transmission
+from .tracing.transport import diffuse_only, has_smooth_transmission
 
 KERNELS = ("box", "cone", "epanechnikov")
 _KERNEL_AREA = {"box": 1.0, "cone": 1.0 / 3.0, "epanechnikov": 0.5}
@@ -52,7 +52,7 @@ def delta_context(mode=None) -> mi.BSDFContext:
 
 
 def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
-                transmission: bool = False):
+                transmission: bool = False, lambertian: bool = False):
     """The per-photon term every density estimate shares: ``term(j, mask) -> (f_r Φ_p, ok)``.
 
     f_r uses the non-delta lobes; photons arriving from the other side of the surface
@@ -67,12 +67,22 @@ def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
     Mitsuba's eval in Radiance mode, which holds the 1/η² of radiance crossing the
     interface (the photons, traced in Importance mode, carry flux, which refraction does
     not scale). Reflection-only BSDFs keep the side test (it stops leaks through thin walls).
+
+    ``lambertian`` (static: the scene's diffuse-only BSDFs are Lambertian,
+    tracing/transport.SceneLobes): at queries whose BSDF is diffuse-only, f_r is one value
+    over the viewer's hemisphere, evaluated once per query at the normal instead of once per
+    photon (a virtual call in the query loop).
     """
     ctx = smooth_context()
     view_side = dr.sign(dr.dot(si.to_world(si.wi), si.n))
     n_view = si.n * view_side
     if transmission:
         both_sides = has_smooth_transmission(bsdf.flags())
+    if lambertian:
+        lamb = diffuse_only(bsdf.flags())
+        # (the normal on the viewer's side: where every photon that passes the side test is)
+        f_lamb = bsdf.eval(ctx, si, mi.Vector3f(0.0, 0.0, dr.sign(mi.Frame3f.cos_theta(si.wi))),
+                           lamb)
 
     def term(j, mask):
         # The records are decoded here, in the query kernel (tracing/records.py).
@@ -99,7 +109,12 @@ def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
         flux = photons.gather_flux(j, ok)
         wo = si.to_local(wi)
         # BSDF.eval returns f·|cos θ_o|; the density estimate needs f alone.
-        f = bsdf.eval(ctx, si, wo, ok) / dr.maximum(dr.abs(mi.Frame3f.cos_theta(wo)), 1e-6)
+        if lambertian:
+            f = bsdf.eval(ctx, si, wo, ok & ~lamb) / \
+                dr.maximum(dr.abs(mi.Frame3f.cos_theta(wo)), 1e-6)
+            f = dr.select(lamb, f_lamb, f)
+        else:
+            f = bsdf.eval(ctx, si, wo, ok) / dr.maximum(dr.abs(mi.Frame3f.cos_theta(wo)), 1e-6)
         return dr.select(ok, f * flux, 0.0), ok
 
     return term
@@ -107,18 +122,18 @@ def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
 
 def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
                     kernel: str = "box", active=True, max_depth: int | None = None,
-                    transmission: bool = False):
+                    transmission: bool = False, lambertian: bool = False):
     """Σ_p w_p f_r(x, ω_p, ω_o) Φ_p / (∫w dA) at ``si`` over the photons within ``radius``.
 
     ``radius`` is a python float or per-lane mi.Float. ``max_depth``: only photons of at
-    most that many segments from the light (a path-length limit). ``transmission``: see
-    :func:`photon_term`. Returns (L_r, count).
+    most that many segments from the light (a path-length limit). ``transmission``,
+    ``lambertian``: see :func:`photon_term`. Returns (L_r, count).
     """
     if isinstance(radius, (int, float)):
         radius = dr.opaque(mi.Float, float(radius))  # a literal would recompile per value
     r2 = dr.square(mi.Float(radius))
     depth_limit = None if max_depth is None else dr.opaque(mi.UInt32, max(int(max_depth), 0))
-    term = photon_term(photons, si, bsdf, depth_limit, transmission)
+    term = photon_term(photons, si, bsdf, depth_limit, transmission, lambertian)
 
     def contribution(j, d2, mask):
         value, _ = term(j, mask)
@@ -132,7 +147,8 @@ def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
 
 def knn_radiance(photons, grid, si, bsdf, k: int, r_max: float, min_photons: int,
                  kernel: str = "box", active=True, r_guess: float | None = None,
-                 max_depth: int | None = None, transmission: bool = False):
+                 max_depth: int | None = None, transmission: bool = False,
+                 lambertian: bool = False):
     """The seed's RadianceEstimate: k nearest photons within r_max, zero below ``min_photons``.
 
     k = 0 means a fixed-radius estimate at r_max. ``r_guess`` (< r_max) is a radius
@@ -146,7 +162,7 @@ def knn_radiance(photons, grid, si, bsdf, k: int, r_max: float, min_photons: int
     else:
         r = mi.Float(r_max)
     L, count = photon_radiance(photons, grid, si, bsdf, r, kernel, active, max_depth,
-                               transmission)
+                               transmission, lambertian)
     if kernel == "box":
         # r_k passes through the k-th photon, so k photons over π r_k² overestimate the
         # density by k/(k-1) (exactly so for a Poisson process); (k-1)/(π r_k²) does not.

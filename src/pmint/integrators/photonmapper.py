@@ -524,7 +524,8 @@ class PhotonMapper(mi.SamplingIntegrator):
         L, _ = knn_radiance(pm, maps[which + "_map_grid"], si, si.bsdf(), k,
                             r_max, self.min_photons, self.kernel, active,
                             r_guess=maps[which + "_map_guess"], max_depth=photon_depth,
-                            transmission=maps["lobes"].smooth_transmission)
+                            transmission=maps["lobes"].smooth_transmission,
+                            lambertian=maps["lobes"].lambertian)
         return L
 
     def gather_estimate(self, maps, si, flags, active, photon_depth=None):

@@ -29,15 +29,43 @@ from ..util import channel_mean
 SMOOTH_TRANSMISSION = int(mi.BSDFFlags.GlossyTransmission) | int(mi.BSDFFlags.DiffuseTransmission)
 
 
+#: Every lobe bit of BSDFFlags (not the side and property flags).
+LOBE_BITS = int(mi.BSDFFlags.All)
+#: BSDF plugins whose value is one constant over the viewer's hemisphere (Lambertian), and
+#: the wrappers that stay Lambertian when everything they hold is.
+LAMBERTIAN = ("SmoothDiffuse",)
+LAMBERTIAN_WRAPPERS = ("TwoSidedBRDF", "BlendBSDF")
+
+
 @dataclass(frozen=True)
 class SceneLobes:
     smooth_transmission: bool   # some BSDF has a glossy or diffuse transmission lobe
     null: bool                  # some BSDF has a null (pass-through) component
+    #: every BSDF whose only lobe is diffuse reflection is Lambertian (:func:`diffuse_only`
+    #: then says per lane that f_r does not depend on the directions: photon sums take it
+    #: out of the sum, estimators.photon_term)
+    lambertian: bool = False
+
+
+def diffuse_only(flags) -> mi.Bool:
+    """Per lane: the BSDF (its ``flags()``) has diffuse reflection as its only lobe."""
+    return (mi.UInt32(flags) & LOBE_BITS) == int(mi.BSDFFlags.DiffuseReflection)
+
+
+def _lambertian(bsdf) -> bool:
+    name = bsdf.class_name()
+    if name in LAMBERTIAN:
+        return True
+    if name not in LAMBERTIAN_WRAPPERS:
+        return False
+    inner = [n for n in mi.traverse(bsdf).hierarchy if isinstance(n, mi.BSDF) and n is not bsdf]
+    return bool(inner) and all(n.class_name() in LAMBERTIAN + LAMBERTIAN_WRAPPERS for n in inner)
 
 
 def scene_lobes(scene: mi.Scene) -> SceneLobes:
     """The lobes of every BSDF the scene renders (instances' shape groups included)."""
     trans = null = False
+    lambertian = True
     for shape, _, _ in scene_shapes(scene):
         bsdf = shape.bsdf()
         if bsdf is None:
@@ -46,7 +74,9 @@ def scene_lobes(scene: mi.Scene) -> SceneLobes:
             f = int(bsdf.flags(c))
             trans |= bool(f & SMOOTH_TRANSMISSION)
             null |= bool(f & int(mi.BSDFFlags.Null))
-    return SceneLobes(trans, null)
+        if int(bsdf.flags()) & LOBE_BITS == int(mi.BSDFFlags.DiffuseReflection):
+            lambertian &= _lambertian(bsdf)
+    return SceneLobes(trans, null, lambertian)
 
 
 def has_smooth_transmission(flags) -> mi.Bool:
