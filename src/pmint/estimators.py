@@ -80,9 +80,11 @@ def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
         both_sides = has_smooth_transmission(bsdf.flags())
     if lambertian:
         lamb = diffuse_only(bsdf.flags())
-        # (the normal on the viewer's side: where every photon that passes the side test is)
-        f_lamb = bsdf.eval(ctx, si, mi.Vector3f(0.0, 0.0, dr.sign(mi.Frame3f.cos_theta(si.wi))),
-                           lamb)
+        # At the shading normal on the viewer's side; a photon counts where its direction
+        # is on that side of the shading frame too (as the BSDF's own eval decides: with
+        # shading normals the geometric side test above is not the same test).
+        side = dr.sign(mi.Frame3f.cos_theta(si.wi))
+        f_lamb = bsdf.eval(ctx, si, mi.Vector3f(0.0, 0.0, side), lamb)
 
     def term(j, mask):
         # The records are decoded here, in the query kernel (tracing/records.py).
@@ -112,7 +114,7 @@ def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
         if lambertian:
             f = bsdf.eval(ctx, si, wo, ok & ~lamb) / \
                 dr.maximum(dr.abs(mi.Frame3f.cos_theta(wo)), 1e-6)
-            f = dr.select(lamb, f_lamb, f)
+            f = dr.select(lamb, dr.select(mi.Frame3f.cos_theta(wo) * side > 0, f_lamb, 0.0), f)
         else:
             f = bsdf.eval(ctx, si, wo, ok) / dr.maximum(dr.abs(mi.Frame3f.cos_theta(wo)), 1e-6)
         return dr.select(ok, f * flux, 0.0), ok
