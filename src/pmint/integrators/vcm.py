@@ -1438,9 +1438,9 @@ class VCM(mi.SamplingIntegrator):
 
     def _merge_volume(self, v: Vertex, grid, beta, dvcm, dvm, go, t_op):
         """Vertex merging at medium vertices with the light sub-paths' medium vertices within
-        r_v: a ball kernel, 1 / ((4/3) π r_v³ N_L), the point-point estimate of Křivánek et al.
-        2014 (their sec. 5, "P-P"), with the weights of report eq. 38, 39 and η_v in place of
-        η (:meth:`_fac`). A light vertex's β holds σ_s at its collision (its stored flux is
+        r_v: a ball kernel, 1 / ((4/3) π r_v³ N_L), the point-point ("P-P") estimate of
+        Křivánek et al. 2014, with the weights of report eq. 38, 39 and η_v in place of η
+        (:meth:`_fac`). A light vertex's β holds σ_s at its collision (its stored flux is
         the scattered one, as a volume photon's); ``beta``, the eye sub-path's, must not."""
         mis, f, s = self.mis, self._f, self._sorted_v
         limit = None if self.max_depth == -1 else dr.opaque(mi.UInt32, self.max_depth) - t_op

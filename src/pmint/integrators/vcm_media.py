@@ -24,7 +24,7 @@ ratio tracking in heterogeneous ones, through pure ``null`` surfaces; any other 
 blocks them.
 
 **MIS** (Křivánek et al. 2014, "Unifying points, beams, and paths in volumetric light
-transport simulation", sec. 4: a vertex's pdf in volume measure). The area pdf of sampling
+transport simulation": a vertex's pdf in volume measure). The area pdf of sampling
 vertex x_i from x_(i-1) becomes
 
     p(x_i) = p_σ(x_(i-1) → x_i) · c_i · T̃(x_(i-1), x_i) / d²,
