@@ -889,24 +889,14 @@ class VCM(mi.SamplingIntegrator):
             r = RNG.__new__(RNG)
             r.pcg = pcg
             beta_in = beta
+            si, bsdf, v, valid, ray_in, seg, ch, medium = self._arrive(scene, ray, active, med,
+                                                                       r.pcg)
+            smooth_lobe = mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
             if media:
-                medium, ch = med[0], (med[1] if media.spectral else mi.UInt32(0))
-                seg = VM.walk(scene, ray, medium, r.pcg, ch, active, media.heterogeneous)
-                si, vol, ray_in = seg.si, seg.vol, seg.ray
-                valid = active & (si.is_valid() | vol)
-                beta = dr.select(active, beta * seg.weight *
-                                 dr.select(vol, mi.Spectrum(seg.mei.sigma_s), 1.0), beta)
-                medium = seg.medium
-                bsdf = si.bsdf(ray_in)
-                v = Vertex(si, bsdf, vol, seg.mei, medium, VM.sigma_mis(seg.mei, f["unit"]))
-                smooth = valid & (vol | mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth))
-            else:
-                si = scene.ray_intersect(ray, active)
-                valid = active & si.is_valid()
-                bsdf = si.bsdf(ray)
-                v = Vertex(si, bsdf)
-                smooth = valid & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-                ray_in = ray
+                vol = v.vol
+                beta = dr.select(active, beta * seg.weight, beta) * VM.scattering(seg)
+                smooth_lobe |= vol
+            smooth = valid & smooth_lobe
             # ---------------------- MIS update at the hit (eq. 34-36; media: vcm_media.py)
             cos_in = v.c(ray_in.d)
             # Distances between the vertices, not si.t: a ray starts off its surface by
@@ -1039,6 +1029,23 @@ class VCM(mi.SamplingIntegrator):
         dr.eval(buf.slot_of)
         return buf, n_stored, int(n_capped[0])
 
+    def _arrive(self, scene, ray, active, med, pcg):
+        """The vertex a sub-path's ``ray`` reaches: (si, bsdf, vertex, valid, the ray of the
+        last piece, segment, channel, medium). Without media one intersection (segment,
+        channel, medium None); with media (``med``: the loop's medium and channel) the
+        segment's walk (vcm_media.walk), which may end at a medium vertex."""
+        media = self._media
+        if not media:
+            si = scene.ray_intersect(ray, active)
+            bsdf = si.bsdf(ray)
+            return si, bsdf, Vertex(si, bsdf), active & si.is_valid(), ray, None, None, None
+        medium, ch = med[0], (med[1] if media.spectral else mi.UInt32(0))
+        seg = VM.walk(scene, ray, medium, pcg, ch, active, media.heterogeneous)
+        si = seg.si
+        bsdf = si.bsdf(seg.ray)
+        v = Vertex(si, bsdf, seg.vol, seg.mei, seg.medium, VM.sigma_mis(seg.mei, self._f["unit"]))
+        return si, bsdf, v, active & (si.is_valid() | seg.vol), seg.ray, seg, ch, seg.medium
+
     def _scatter(self, v: Vertex, ctx, r, go, rr_on, light, ray, beta, dvcm, dvc, dvm, prev_p,
                  beta_ref=None, medium=None):
         """Continue a sub-path from the vertex ``v`` by BSDF (or phase function) sampling, with
@@ -1131,25 +1138,15 @@ class VCM(mi.SamplingIntegrator):
         def body(t, active, ray, beta, dvcm, dvc, dvm, prev_p, pcg, L_uni, L_conn, L_vm, *med):
             r = RNG.__new__(RNG)
             r.pcg = pcg
-            ch = None
+            si, bsdf, v, valid, ray, seg, ch, medium = self._arrive(scene, ray, active, med,
+                                                                    r.pcg)
             if media:
-                medium, ch = med[0], (med[1] if media.spectral else mi.UInt32(0))
+                vol = v.vol
                 L_vv = med[-1]
-                seg = VM.walk(scene, ray, medium, r.pcg, ch, active, media.heterogeneous)
-                si, vol, ray = seg.si, seg.vol, seg.ray
-                valid = active & (si.is_valid() | vol)
                 beta = dr.select(active, beta * seg.weight, beta)
                 beta_walk = beta     # (what merging at a medium vertex multiplies: its σ_s is
-                beta = beta * dr.select(vol, mi.Spectrum(seg.mei.sigma_s), 1.0)  # the light's)
-                medium = seg.medium
-                bsdf = si.bsdf(ray)
-                v = Vertex(si, bsdf, vol, seg.mei, medium, VM.sigma_mis(seg.mei, f["unit"]))
+                beta = beta * VM.scattering(seg)                     # the light vertex's)
                 t_mis = mis(VM.tr_mis(seg.tau))    # T̃ of the segment (vcm_media.py)
-            else:
-                si = scene.ray_intersect(ray, active)
-                valid = active & si.is_valid()
-                bsdf = si.bsdf(ray)
-                v = Vertex(si, bsdf)
             first = t == 1
             cos_in = v.c(ray.d)
             seg2 = dr.squared_norm(v.p - prev_p)   # not si.t: see the light sub-paths

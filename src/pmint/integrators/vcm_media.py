@@ -111,6 +111,12 @@ class Segment:
     ray: mi.Ray3f                   # the ray of the last piece (what si.bsdf and emitters read)
 
 
+def scattering(seg: Segment) -> mi.Spectrum:
+    """σ_s at the segment's medium vertex (1 where it ends at a surface): with the flight's
+    weight Tr/p, a real collision's scattered share."""
+    return dr.select(seg.vol, mi.Spectrum(seg.mei.sigma_s), 1.0)
+
+
 def walk(scene, ray, medium, pcg, channel, active, heterogeneous: bool) -> Segment:
     """Follow ``ray`` (in ``medium``) to its first real collision or to the first surface
     that is not a pure null boundary (stepped over: medium updated, no vertex); a nested
