@@ -117,12 +117,14 @@ _REF: dict = {}
 
 
 def reference(case: str):
-    """(mean, standard error) of path's region means over PATH_SEEDS renders (cached)."""
+    """(scene, mean, standard error) of path's region means over PATH_SEEDS renders (the
+    numbers cached, the scene loaded anew: a scene kept alive slows every later render in
+    the process, see conftest.py)."""
     if case not in _REF:
         scene = scene_of(case)
         m = np.array([region_means(render(scene, "path", s)) for s in range(PATH_SEEDS)])
-        _REF[case] = (scene, m.mean(0), m.std(0, ddof=1) / np.sqrt(PATH_SEEDS))
-    return _REF[case]
+        _REF[case] = (m.mean(0), m.std(0, ddof=1) / np.sqrt(PATH_SEEDS))
+    return (scene_of(case), *_REF[case])
 
 
 @pytest.mark.parametrize("name", INTEGRATORS)

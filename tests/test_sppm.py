@@ -178,9 +178,11 @@ def test_ppm_converges_on_walls():
 
 # ---------------------------------------------------------------------- per-pixel state
 
-def test_state_stays_valid_for_10000_iterations():
+def test_state_stays_valid_for_2000_iterations():
     """R never grows and stays finite and positive; N and τ stay finite (2x2 pixels, 16
-    photon paths per iteration, direct light from photons so every pixel keeps shrinking)."""
+    photon paths per iteration, direct light from photons so every pixel keeps shrinking).
+    (10 000 iterations took 54 s alone, 190 s in a suite that kept scenes alive; the state's
+    rule over 10 000 updates is the next test's.)"""
     scene = small_point_plane(2, size=4.0)
     integ = sppm(photon_count=16, direct="photons", max_depth=2, initial_radius=0.5)
     prev = {"R": np.full(4, 0.5, np.float32), "bad": []}
@@ -196,11 +198,45 @@ def test_state_stays_valid_for_10000_iterations():
         prev["R"] = R
 
     integ.callback = check
-    img = np.array(mi.render(scene, integrator=integ, spp=10_000))
+    img = np.array(mi.render(scene, integrator=integ, spp=2_000))
     assert not prev["bad"], prev["bad"][:1]
-    assert integ.stats["iterations"] == 10_000
+    assert integ.stats["iterations"] == 2_000
     assert np.isfinite(img).all() and (img > 0).all()
     assert (prev["R"] < 0.5).all()        # it did shrink
+
+
+def test_state_rule_stays_valid_for_10000_iterations():
+    """PixelState.update over 10 000 iterations with photon counts that follow the radius, as
+    a pass's do (M ~ Poisson(λ π R²)), from pixels that almost never find a photon to ones
+    that find thousands: R never grows and stays positive, N, τ and the radiance stay finite,
+    and R shrinks on Knaus & Zwicker's schedule where photons are plentiful."""
+    from pmint.integrators.sppm import PixelState
+    rng = np.random.default_rng(11)
+    lam = np.array([1e-3, 0.3, 3.0, 30.0, 3e2, 3e3, 3e4, 3e5], np.float64)   # per unit area
+    r0, alpha, iters = 0.5, 2.0 / 3.0, 10_000
+    state = PixelState.new(len(lam), r0)
+    prev = np.full(len(lam), r0)
+    for i in range(iters):
+        R = np.array(state.R)
+        assert np.isfinite(R).all() and (R > 0).all() and (R <= prev).all(), (i, R)
+        prev = R
+        if i + 1 == 1_000:
+            R_1000 = R
+        M = rng.poisson(lam * np.pi * R * R).astype(np.float32)
+        phi = (M * rng.uniform(0.5, 1.5, len(lam)) * 1e-2).astype(np.float32)
+        zero = mi.Float(np.zeros(len(lam), np.float32))
+        state.update(mi.Spectrum(zero, zero, zero), mi.Spectrum(mi.Float(phi)), mi.Float(M),
+                     alpha)
+    N, tau, L = np.array(state.N), np.array(state.tau), np.array(state.radiance(iters))
+    assert np.isfinite(N).all() and (N >= 0).all() and np.isfinite(tau).all()
+    assert np.isfinite(L).all() and (L >= 0).all()
+    R = np.array(state.R)
+    assert R[-1] < R[0]                   # more photons, faster shrinking
+    # Where every pass finds photons, R_i² ∝ i^(α-1) (Knaus & Zwicker 2011): from iteration
+    # 1000 to 10 000 the radius falls by 10^((α-1)/2) = 0.681 (measured 0.681-0.682).
+    dense = lam >= 30
+    ratio = R[dense] / R_1000[dense]
+    assert np.all(np.abs(ratio / 10 ** ((alpha - 1) / 2) - 1) < 0.03), ratio
 
 
 # ---------------------------------------------------------------------- kernels

@@ -13,6 +13,8 @@ Mitsuba itself cannot load must fail to load. Renders are shared: the supported 
 (shapes, BSDFs, textures, spectra) stand on the cells of one scene, and every scene is
 rendered once per integrator and cached for the module.
 """
+import traceback
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -127,6 +129,11 @@ def _means(key, build, name: str, entry) -> np.ndarray:
                     rows.append([img.mean()] if regions is None else [img[m].mean() for m in regions])
                 _CACHE[(key, who)] = np.array(rows, dtype=np.float64)
             except Exception as exc:          # reported by the tests that need it
+                # Without its frames' locals: they hold the scene (conftest.py's check).
+                e = exc
+                while e is not None:
+                    traceback.clear_frames(e.__traceback__)
+                    e = e.__cause__ or e.__context__
                 _CACHE[(key, who)] = exc
         del scene
         import gc

@@ -302,9 +302,10 @@ def test_bpt_unbiased_with_more_light_paths_than_pixels():
 
 def test_many_iterations_on_a_tiny_image():
     """A 1x1 image (a closed diffuse sphere around a point light, seen from inside):
-    2,000 iterations in one run stay finite with the radius shrinking on schedule, and
+    500 iterations in one run stay finite with the radius shrinking on schedule, and
     iteration 10,000 alone (radius r_1 10000^(-1/8)) is finite and positive. (10,000 in one
-    run take ~100 s here: per-iteration launch overhead; measured once, finite.)"""
+    run take ~100 s here: per-iteration launch overhead; measured once, finite. 2,000 took
+    22 s of the suite.)"""
     T = mi.ScalarTransform4f
     scene = mi.load_dict({
         "type": "scene",
@@ -316,10 +317,10 @@ def test_many_iterations_on_a_tiny_image():
     integ = integrator("vcm", light_path_count=64, max_depth=8)
     bad = []
     integ.callback = lambda i, snap, stats: bad.append(i) if not math.isfinite(stats["radius"]) else None
-    part = integ.render_partial(scene, seed=2, iterations=2000)
-    assert not bad and part.count == 2000
+    part = integ.render_partial(scene, seed=2, iterations=500)
+    assert not bad and part.count == 500
     assert np.isfinite(part.mean()).all() and (part.mean() > 0).all()
-    assert integ.stats["radius"] == pytest.approx(integ.stats["initial_radius"] * 2000 ** -0.125)
+    assert integ.stats["radius"] == pytest.approx(integ.stats["initial_radius"] * 500 ** -0.125)
     last = integ.render_partial(scene, seed=2, first_iteration=9999, iterations=1)
     assert np.isfinite(last.mean()).all() and (last.mean() > 0).all()
     assert integ.stats["radius"] == pytest.approx(integ.stats["initial_radius"] * 10000 ** -0.125)

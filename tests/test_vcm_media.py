@@ -50,13 +50,15 @@ _REF = {}
 
 
 def _volpath_reference(name, runs=16, spp=512):
+    """(scene, mean, variance of the mean, dof) of ``runs`` volpath renders (the numbers
+    cached, the scene loaded anew: a scene kept alive slows every later render, conftest.py)."""
+    scene = mi.load_dict(SCENES[name]())
     if name not in _REF:
-        scene = mi.load_dict(SCENES[name]())
         imgs = np.stack([np.array(mi.render(scene, integrator=mi.load_dict(
             {"type": "volpath", "max_depth": DEPTH}), spp=spp, seed=3000 + i))[..., :3]
             for i in range(runs)])
-        _REF[name] = (scene, imgs.mean(0), imgs.var(0, ddof=1) / runs, runs - 1)
-    return _REF[name]
+        _REF[name] = (imgs.mean(0), imgs.var(0, ddof=1) / runs, runs - 1)
+    return (scene, *_REF[name])
 
 
 #: What each mode is tested on. bpt: every scene. pt: not the dielectric ball, whose caustic
