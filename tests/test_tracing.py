@@ -203,6 +203,33 @@ def test_reserved_records_grow_and_give_the_same_photons(monkeypatch, caplog):
         assert np.array_equal(np.array(a), np.array(b))
 
 
+def test_passes_without_a_pilot_store_the_same_photons(monkeypatch):
+    """A pass whose longest paths fit PILOT_FREE_BYTES (max_depth 5 here) runs in one chunk
+    without the pilot; forced to run the pilot, it stores the same records (in another
+    order: the pilot's bounces come first)."""
+    from pmint.tracing import photons
+    scene = mi.load_dict(closed_sphere(0.5))
+    n = 3 * photons.PILOT_PATHS
+    calls = []
+    real = photons._trace_chunk
+    monkeypatch.setattr(photons, "_trace_chunk", lambda *a, **k: calls.append(a[4]) or real(*a, **k))
+    one = trace_photons(scene, n, seed=4, max_depth=5)
+    assert calls == [n]
+    monkeypatch.setattr(photons, "PILOT_FREE_BYTES", 0)
+    calls.clear()
+    two = trace_photons(scene, n, seed=4, max_depth=5)
+    assert calls == [photons.PILOT_PATHS, n - photons.PILOT_PATHS]
+
+    def records(pm):
+        cols = [np.array(pm.position).reshape(3, -1), np.array(pm.flux_code).reshape(-1, len(pm)),
+                np.array(pm.wi_code)[None], np.array(pm.nd_code)[None]]
+        rec = np.concatenate([c.view(np.uint32) for c in cols]).T
+        return rec[np.lexsort(rec.T[::-1])]
+
+    assert len(one) == len(two) > n
+    assert np.array_equal(records(one), records(two))
+
+
 def test_photons_far_from_the_origin_start_on_their_light():
     """Moved 1e4 from the origin, an area light's photons start within two small ray offsets
     of the light (pmint.tracing.rays: 2^-18 (1 + |p|) = 0.04 there; Mitsuba's sample_ray

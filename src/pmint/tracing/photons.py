@@ -48,6 +48,11 @@ SAFETY_MAX_DEPTH = 1024
 DEFAULT_CHUNK = 1 << 21
 #: Paths traced first to predict the records of a whole pass (memory-budget check).
 PILOT_PATHS = 1 << 14
+#: No pilot where even the longest paths (every path ``max_depth`` records) stay within this
+#: many bytes at the peak: the pilot's chunk runs every bounce kernel a second time, ~12 ms
+#: of a 250 K-path pass at max_depth 10 (16 %, cornell-box-spheres). A constant, not the
+#: machine's budget, so that a pass is chunked alike on every machine (one seed, one image).
+PILOT_FREE_BYTES = 1 << 30
 #: Bytes of in-flight state per path of a chunk (ray, flux, depth, flags, PCG32 state,
 #: compaction indices and their gathered copies; an upper estimate).
 PATH_STATE_BYTES = 256
@@ -211,7 +216,8 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
                   exceeding it raises MemoryError naming ``name`` (the caller's parameter,
                   e.g. ``photon_count``). A pilot of the first PILOT_PATHS paths predicts the
                   records of the whole pass, so a pass that cannot fit is refused before the
-                  rest is traced (the running total is checked after every chunk too).
+                  rest is traced (the running total is checked after every chunk too); no
+                  pilot where the most records the pass could store fit PILOT_FREE_BYTES.
     null:         the scene has null BSDF components (None: from its BSDFs' flags); a pass
                   through one counts no segment (tracing/transport.py).
     media:        the scene's media (None: :func:`pmint.tracing.media.scene_media`). With
@@ -254,8 +260,13 @@ def trace_photons(scene: mi.Scene, n_paths: int, seed: int = 0, max_depth: int =
         raise refuse(0, 0, "the wavefront alone exceeds it;")
     # The records of a path are known only by tracing it: the pilot chunk (the pass's first
     # PILOT_PATHS paths, the same photons whatever the chunking) predicts the pass.
+    # Without it when the most records a pass could store fit anyway: one per path in the
+    # caustic map (its paths end at their first store), else one per bounce. Null passes
+    # count no bounce and may store (a mask's cut-outs): scenes with them keep the pilot.
     offsets = list(range(0, n_paths, chunk_size))
-    if n_paths > PILOT_PATHS and chunk_size > PILOT_PATHS:
+    worst = n_paths * (1 if caustic_only else cap) * rec_b * RECORD_PEAK_FACTOR
+    if n_paths > PILOT_PATHS and chunk_size > PILOT_PATHS and \
+            (null or worst > min(budget, PILOT_FREE_BYTES)):
         offsets = [0] + list(range(PILOT_PATHS, n_paths, chunk_size))
     store = _RecordStore()
     vstore = _RecordStore() if media else None
