@@ -50,7 +50,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..estimators import photon_term, smooth_context
+from ..estimators import delta_context, photon_term, smooth_context
 from ..params import Params
 from ..partial import Partial, merge_partials  # noqa: F401 (pmint.integrators.sppm.Partial)
 from ..scene_info import check_radius_precision, scene_features
@@ -162,11 +162,13 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
     _, ray, beta, _ = film.camera_rays(seed, pass_index, spp)
     n = film.n_pixels * spp
     rng = RNG(n, seed_hash(seed, pass_index, 0x5A))
-    vp = VisiblePoints(dr.zeros(mi.SurfaceInteraction3f, n), dr.zeros(mi.Spectrum, n),
-                       dr.zeros(mi.Bool, n), dr.zeros(mi.UInt32, n), dr.zeros(mi.Spectrum, n))
     # The walk's depth d reaches its vertex with d + 1 segments: no deeper than max_depth.
     walk_depth = max_specular_depth if max_depth == -1 else \
         min(max_specular_depth, max_depth - 1)
+    if not null and not media:
+        return _visible_points_loop(scene, ray, beta, rng, walk_depth, hide_emitters)
+    vp = VisiblePoints(dr.zeros(mi.SurfaceInteraction3f, n), dr.zeros(mi.Spectrum, n),
+                       dr.zeros(mi.Bool, n), dr.zeros(mi.UInt32, n), dr.zeros(mi.Spectrum, n))
     # Opaque: every bounce after the first runs the same kernel, however deep a pass goes.
     segments = lambda depth: dr.opaque(mi.UInt32, depth + 1)
 
@@ -216,6 +218,57 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
     dr.make_opaque(vp.si, vp.beta, vp.found, vp.depth, vp.emitted)
     if media:
         dr.make_opaque(vp.volume, vp.mei, vp.medium)
+    return vp
+
+
+def _visible_points_loop(scene, ray, beta, rng, walk_depth: int,
+                         hide_emitters: bool) -> VisiblePoints:
+    """:func:`trace_visible_points` in scenes without null components or media: the same walk
+    (delta lobes followed, emission seen along them added, the ``pick`` at vertices with both
+    lobes) as one symbolic loop, like Mitsuba's ``path``, instead of a kernel and a host
+    round trip per bounce (221 launches and 35 ms at 256² on cornell-box-spheres). The loop
+    keeps the ray that reaches each pixel's visible point; one ``ray_intersect`` after it
+    gives the interaction there (the same hit: the same ray)."""
+    n = dr.width(beta)
+    ctx = delta_context()
+    walk_max = dr.opaque(mi.UInt32, walk_depth)
+    hide = dr.opaque(mi.Bool, hide_emitters)
+
+    def body(depth, active, ray, beta, found, v_depth, emitted, pcg):
+        si = scene.ray_intersect(ray, active)
+        seen = active & ((depth > 0) | ~hide)
+        emitted[seen] += beta * si.emitter(scene).eval(si, seen)
+        bsdf = si.bsdf(ray)
+        flags = bsdf.flags()
+        valid = active & si.is_valid()
+        smooth = valid & mi.has_flag(flags, mi.BSDFFlags.Smooth)
+        delta = valid & mi.has_flag(flags, mi.BSDFFlags.Delta)
+        # One of the two with probability 1/2 where the vertex has both lobes (weight 2).
+        stop = smooth & (~delta | (pcg.next_float32(active) < 0.5))
+        w_pick = dr.select(smooth & delta, 2.0, 1.0)
+        delta &= ~stop & (depth < walk_max)
+        bs, w = bsdf.sample(ctx, si, pcg.next_float32(active),
+                            mi.Point2f(pcg.next_float32(active), pcg.next_float32(active)), delta)
+        beta_next = beta * w * w_pick
+        alive = delta & (bs.pdf > 0) & (dr.max(beta_next, axis=0) > 0)
+        found |= stop
+        v_depth = dr.select(stop, depth + 1, v_depth)
+        beta = dr.select(stop, beta * w_pick, dr.select(alive, beta_next, beta))
+        ray = dr.select(alive, spawn_ray(si, si.to_world(bs.wo)), ray)
+        return depth + 1, alive, ray, beta, found, v_depth, emitted, pcg
+
+    state = (dr.zeros(mi.UInt32, n), dr.full(mi.Bool, True, n), mi.Ray3f(ray), mi.Spectrum(beta),
+             dr.zeros(mi.Bool, n), dr.zeros(mi.UInt32, n), dr.zeros(mi.Spectrum, n), rng.pcg)
+    with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False):   # traced once (vcm._loop)
+        _, _, ray, beta, found, v_depth, emitted, _ = dr.while_loop(
+            state, lambda depth, active, *rest: active, body,
+            labels=("depth", "active", "ray", "beta", "found", "v_depth", "emitted", "pcg"),
+            label="pmint.sppm.visible_points")
+    si = scene.ray_intersect(ray, found)
+    beta = dr.select(found, beta, 0.0)
+    dr.eval(si, beta, found, v_depth, emitted)
+    vp = VisiblePoints(si, beta, found, v_depth, emitted)
+    dr.make_opaque(vp.si, vp.beta, vp.found, vp.depth, vp.emitted)
     return vp
 
 
