@@ -47,8 +47,10 @@ def no_scene_outlives_its_module(request):
     if not mi.variant():
         mi.set_variant("llvm_ad_rgb")
     gc.collect()
-    before = live_instances()
+    before, failed = live_instances(), request.session.testsfailed
     yield
+    if request.session.testsfailed > failed:
+        return   # a failure's traceback holds its scene: the failure is the report
     gc.collect()
     after = live_instances()
     left = {k: after[k] - before[k] for k in after if after[k] > before[k]}

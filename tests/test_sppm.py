@@ -239,6 +239,30 @@ def test_state_rule_stays_valid_for_10000_iterations():
     assert np.all(np.abs(ratio / 10 ** ((alpha - 1) / 2) - 1) < 0.03), ratio
 
 
+@pytest.mark.parametrize("name, hide, chains", [("cornell-box-spheres", False, True),
+                                                ("caustic-point", True, True),
+                                                ("glossy", False, False)])
+def test_symbolic_camera_pass_matches_the_wavefront_walk(name, hide, chains):
+    """The camera pass as one symbolic loop finds the visible points the wavefront walk finds
+    (the same random numbers per lane): the same pixels and depths, the same throughput and
+    emission seen along delta chains to float rounding, the same hits."""
+    from pmint.integrators.common import Film
+    scene = load_scene(name, res=24)
+    film = Film(scene.sensors()[0])
+    vps = [S().trace_visible_points(scene, film, 3, 1, -1, 8, hide, 2, symbolic=sym)
+           for sym in (True, False)]
+    a, b = ({k: np.array(v) for k, v in (("found", vp.found), ("depth", vp.depth),
+                                         ("beta", vp.beta), ("emitted", vp.emitted),
+                                         ("p", vp.si.p))} for vp in vps)
+    assert a["found"].any() and (a["depth"] > 1).any() == chains   # delta chains walked
+    assert np.array_equal(a["found"], b["found"])
+    f = a["found"]
+    assert np.array_equal(a["depth"][f], b["depth"][f])
+    for k in ("beta", "emitted"):
+        assert np.allclose(a[k], b[k], rtol=1e-5, atol=1e-7), k
+    assert np.allclose(a["p"][:, f], b["p"][:, f], rtol=1e-5, atol=1e-5)
+
+
 # ---------------------------------------------------------------------- kernels
 
 @pytest.mark.parametrize("kind, props", [("sppm", {}), ("sppm", {"radius_mode": "global"}),

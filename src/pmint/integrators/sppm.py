@@ -145,7 +145,8 @@ class VisiblePoints:
 
 def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_depth: int,
                          max_specular_depth: int, hide_emitters: bool,
-                         spp: int = 1, null: bool | None = None, media=None) -> VisiblePoints:
+                         spp: int = 1, null: bool | None = None, media=None,
+                         symbolic: bool = True) -> VisiblePoints:
     """``spp`` camera rays per pixel (pixel-major lanes), followed through delta lobes to a
     non-delta vertex (:func:`pmint.tracing.chains.walk_delta_chain`, ``pick``).
 
@@ -155,7 +156,9 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
     sppm_media.py): the rays start in the sensor's medium and sample a free flight on every
     segment (tracing/media.py); a real collision makes a volume visible point
     (``vp.volume``), with the flight's weight Tr/p in β. Without media the kernels are
-    those of a scene that never had any.
+    those of a scene that never had any. ``symbolic`` (scenes without null components or
+    media): the walk as one symbolic loop (:func:`_visible_points_loop`); False: the
+    wavefront walk, one kernel per bounce, that the other scenes take.
     """
     if null is None:   # static: null components are stepped over, not vertices
         null = scene_lobes(scene).null
@@ -165,7 +168,7 @@ def trace_visible_points(scene, film: Film, seed: int, pass_index: int, max_dept
     # The walk's depth d reaches its vertex with d + 1 segments: no deeper than max_depth.
     walk_depth = max_specular_depth if max_depth == -1 else \
         min(max_specular_depth, max_depth - 1)
-    if not null and not media:
+    if symbolic and not null and not media:
         return _visible_points_loop(scene, ray, beta, rng, walk_depth, hide_emitters)
     vp = VisiblePoints(dr.zeros(mi.SurfaceInteraction3f, n), dr.zeros(mi.Spectrum, n),
                        dr.zeros(mi.Bool, n), dr.zeros(mi.UInt32, n), dr.zeros(mi.Spectrum, n))
