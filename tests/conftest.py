@@ -44,13 +44,15 @@ def live_instances(probe: int = 256) -> dict:
 def no_scene_outlives_its_module(request):
     """A module's caches of numbers may stay, its scenes may not: they would slow every later
     test (see :func:`live_instances`). Fails the module's last test if any stay alive."""
-    if not mi.variant():
+    if mi.variant() != "llvm_ad_rgb":
         mi.set_variant("llvm_ad_rgb")
     gc.collect()
     before, failed = live_instances(), request.session.testsfailed
     yield
     if request.session.testsfailed > failed:
         return   # a failure's traceback holds its scene: the failure is the report
+    if mi.variant() != "llvm_ad_rgb":   # count in the registry counted before
+        mi.set_variant("llvm_ad_rgb")
     gc.collect()
     after = live_instances()
     left = {k: after[k] - before[k] for k in after if after[k] > before[k]}
