@@ -183,3 +183,14 @@ def begin_render(scene, sensor):
         sensor = sensors[sensor]
     check_sensor(sensor)
     return sensor
+
+
+def while_active(state, body, labels, label):
+    """``dr.while_loop`` over ``state`` while its second entry (the active mask) holds,
+    without Dr.Jit's loop optimisation (constant propagation, loop-invariant state), which
+    traces every body twice: in vcm the bodies' tracing was a tenth of an iteration.
+    Evaluate the outputs needed in one ``dr.eval`` (a body with scatter_inc cannot run
+    twice)."""
+    with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False):
+        return dr.while_loop(state, lambda depth, active, *rest: active, body, labels=labels,
+                             label=label)

@@ -58,12 +58,13 @@ from ..search.grid import HashGrid
 from ..support import check_scene
 from ..tracing import photons as _photons
 from ..tracing.emission import emitter_powers
-from ..tracing.chains import walk_delta_chain
+from ..tracing.chains import delta_flags, pick_lobe, walk_delta_chain
 from ..tracing.photons import PhotonMap, trace_photons
 from ..tracing.rays import sample_emitter_visible, spawn_ray
 from ..tracing.media import sample_channel, scene_media, sensor_medium, walk_to_event
 from ..tracing.transport import intersect, sample_lobes, scene_lobes
-from .common import RNG, Film, add_at, begin_render, iteration_count, mis_power, plain_seed, seed_hash
+from .common import (RNG, Film, add_at, begin_render, iteration_count, mis_power, plain_seed,
+                     seed_hash, while_active)
 from .sppm_media import auto_volume_radius, direct_media, gather_volume
 
 log = logging.getLogger("pmint")
@@ -242,14 +243,9 @@ def _visible_points_loop(scene, ray, beta, rng, walk_depth: int,
         seen = active & ((depth > 0) | ~hide)
         emitted[seen] += beta * si.emitter(scene).eval(si, seen)
         bsdf = si.bsdf(ray)
-        flags = bsdf.flags()
-        valid = active & si.is_valid()
-        smooth = valid & mi.has_flag(flags, mi.BSDFFlags.Smooth)
-        delta = valid & mi.has_flag(flags, mi.BSDFFlags.Delta)
-        # One of the two with probability 1/2 where the vertex has both lobes (weight 2).
-        stop = smooth & (~delta | (pcg.next_float32(active) < 0.5))
-        w_pick = dr.select(smooth & delta, 2.0, 1.0)
-        delta &= ~stop & (depth < walk_max)
+        smooth, delta = delta_flags(bsdf.flags(), active & si.is_valid(), False, None)
+        stop, delta, w_pick = pick_lobe(smooth, delta, pcg.next_float32(active))
+        delta &= depth < walk_max
         bs, w = bsdf.sample(ctx, si, pcg.next_float32(active),
                             mi.Point2f(pcg.next_float32(active), pcg.next_float32(active)), delta)
         beta_next = beta * w * w_pick
@@ -262,11 +258,9 @@ def _visible_points_loop(scene, ray, beta, rng, walk_depth: int,
 
     state = (dr.zeros(mi.UInt32, n), dr.full(mi.Bool, True, n), mi.Ray3f(ray), mi.Spectrum(beta),
              dr.zeros(mi.Bool, n), dr.zeros(mi.UInt32, n), dr.zeros(mi.Spectrum, n), rng.pcg)
-    with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False):   # traced once (vcm._loop)
-        _, _, ray, beta, found, v_depth, emitted, _ = dr.while_loop(
-            state, lambda depth, active, *rest: active, body,
-            labels=("depth", "active", "ray", "beta", "found", "v_depth", "emitted", "pcg"),
-            label="pmint.sppm.visible_points")
+    _, _, ray, beta, found, v_depth, emitted, _ = while_active(
+        state, body, ("depth", "active", "ray", "beta", "found", "v_depth", "emitted", "pcg"),
+        "pmint.sppm.visible_points")
     si = scene.ray_intersect(ray, found)
     beta = dr.select(found, beta, 0.0)
     dr.eval(si, beta, found, v_depth, emitted)

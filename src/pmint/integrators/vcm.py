@@ -74,7 +74,8 @@ from ..tracing.photons import SAFETY_MAX_DEPTH
 from ..tracing.rays import surface_offset
 from . import vcm_media as VM
 from .vcm_media import Vertex
-from .common import RNG, Film, begin_render, iteration_count, plain_seed, seed_hash
+from .common import (RNG, Film, begin_render, iteration_count, plain_seed, seed_hash,
+                     while_active)
 from ..partial import Partial
 
 #: Automatic merging radius: a disk that receives this many light paths' first hits per
@@ -1000,7 +1001,11 @@ class VCM(mi.SamplingIntegrator):
         if media:
             state += (medium0,) + ((channel,) if media.spectral else ())
             labels += ("medium",) + (("channel",) if media.spectral else ())
-        out = _loop(state, body, labels, "pmint.vcm.light_path")
+        # (Tried: a second kernel over the lanes still alive after Russian roulette begins,
+        # compacted, against the packets that carry a few live lanes through the last
+        # bounces: 2 to 12 % slower on the three benchmark scenes with two threads; the sync
+        # between the kernels cost more than the tail.)
+        out = while_active(state, body, labels, "pmint.vcm.light_path")
         capped, stored_per_path = out[2], out[9]
         dr.eval(light_img, counter, capped, *((buf.records.data, path_of, rank_of,
                                                stored_per_path, splats) if store else ()))
@@ -1239,7 +1244,7 @@ class VCM(mi.SamplingIntegrator):
         if media:
             state += (medium0,) + ((channel,) if media.spectral else ()) + (mi.Spectrum(zero),)
             labels += ("medium",) + (("channel",) if media.spectral else ()) + ("L_vv",)
-        out = _loop(state, body, labels, "pmint.vcm.eye_path")
+        out = while_active(state, body, labels, "pmint.vcm.eye_path")
         L_uni, L_conn, L_vm = out[9:12]
         layers["unidirectional"] = layers["unidirectional"] + L_uni
         layers["connection"] = layers["connection"] + L_conn
@@ -1542,21 +1547,6 @@ def _reads_uv_partials(scene) -> bool:
     then store them)."""
     names = " ".join(str(s.bsdf()) for s in scene.shapes() if s.bsdf() is not None)
     return "BumpMap" in names or "NormalMap" in names
-
-
-def _loop(state, body, labels, label):
-    """``dr.while_loop`` over ``state`` while its second entry (the active mask) holds,
-    without Dr.Jit's loop optimisation (constant propagation, loop-invariant state), which
-    traces every body twice: the bodies' tracing was a tenth of an iteration. Evaluate the
-    outputs needed in one ``dr.eval`` (a body with scatter_inc cannot run twice).
-
-    (Tried: a second kernel over the lanes still alive after Russian roulette begins,
-    compacted, against the packets that carry a few live lanes through the last bounces:
-    2 to 12 % slower on the three benchmark scenes with two threads; the sync between the
-    kernels cost more than the tail.)"""
-    with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False):
-        return dr.while_loop(state, lambda depth, active, *rest: active, body, labels=labels,
-                             label=label)
 
 
 def _add_at(target, value, index, active):

@@ -55,6 +55,14 @@ def delta_flags(flags, valid, null: bool, media) -> tuple:
     return smooth, delta
 
 
+def pick_lobe(smooth, delta, u):
+    """SPPM's one visible point per camera path: at a vertex with both lobes (e.g.
+    ``plastic``) the path stops there or follows its delta lobe with probability 1/2 each.
+    Returns (stop, delta lobe followed, the weight 2 of either choice there, else 1)."""
+    stop = smooth & (~delta | (u < 0.5))
+    return stop, delta & ~stop, dr.select(smooth & delta, 2.0, 1.0)
+
+
 def walk_delta_chain(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, max_depth: int, *,
                      on_hit, on_smooth=None, pick: bool = False, null: bool = False,
                      media=None, medium=None, channel=None, segment=None, si=None,
@@ -97,9 +105,7 @@ def walk_delta_chain(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, max_depth
         smooth, delta = delta_flags(bsdf.flags(), si.is_valid() & active, null, media)
         w_pick = None
         if pick:   # one of the two with probability 1/2 where the vertex has both lobes
-            stop = smooth & (~delta | (rng.next_1d() < 0.5))
-            w_pick = dr.select(smooth & delta, 2.0, 1.0)
-            delta = delta & ~stop
+            stop, delta, w_pick = pick_lobe(smooth, delta, rng.next_1d())
         else:
             stop = smooth
         b_stop = beta if w_pick is None else beta * w_pick
