@@ -96,7 +96,8 @@ def register_baseline(mi, rev: str) -> list[str]:
     src = subprocess.run(["git", "-C", ROOT, "show", f"{rev}:src/pmint/integrators/vcm.py"],
                          check=True, capture_output=True, text=True).stdout
     # Its relative imports, made absolute (it is not loaded as a package module).
-    src = src.replace("from ..", "from pmint.").replace("from .", "from pmint.integrators.")
+    src = src.replace("from . import", "from pmint.integrators import") \
+        .replace("from ..", "from pmint.").replace("from .", "from pmint.integrators.")
     mod = types.ModuleType(f"vcm_at_{rev}")
     exec(compile(src, f"vcm.py@{rev}", "exec"), mod.__dict__)
     names = []

@@ -165,6 +165,8 @@ class EmitterTable:
                 raise ValueError(f"vcm: emitter {em.class_name()} (flags {flags}) is not "
                                  "supported (area, point, spot, directional, constant, envmap are)")
         self.kinds = kind
+        #: An environment emitter is present (eye paths that escape reach it).
+        self.has_env = _ENV in kind
         #: An area emitter has a texture without sample_spectrum (VCM._delta_emission).
         from ..tracing.emission import unsampled_textures
         self.textured = any(k == _AREA and unsampled_textures(e) for k, e in zip(kind, emitters))
@@ -933,13 +935,21 @@ class VCM(mi.SamplingIntegrator):
                 dr.scatter(path_of, pid, slot, ok)
                 dr.scatter(rank_of, n_path, slot, ok)
                 n_path = dr.select(ok, n_path + 1, n_path)
+            go = valid & (depth < max_d)
+            sampled = None
             # ---------------------- connect to the camera (light tracing, eq. 46)
             if do_lt:
                 cam = mi.Bool(smooth)
                 ds, w_sens = sensor.sample_direction(v.interaction() if media else si,
                                                      r.next_2d(), cam)
                 cam &= ds.pdf > 0
-                f_l = v.eval(ctx, ds.d, cam)
+                # f and the reverse pdf towards the camera; without media the scattering
+                # sample too, in the same BSDF call (its random numbers are the next ones
+                # either way; with media the shadow's free flights draw first).
+                (q_cam,), sampled = v.queries(
+                    ctx, [(ds.d, cam, cam & (dvc > 0) & (self.mode != "lt"))],
+                    None if media else (r.next_1d(), r.next_2d(), go))
+                f_l = q_cam[0]
                 pix = mi.Vector2i(dr.floor(ds.uv - crop))
                 cam &= (pix.x >= 0) & (pix.y >= 0) & (pix.x < w_img) & (pix.y < h_img)
                 cos_l = v.c(ds.d)
@@ -956,7 +966,7 @@ class VCM(mi.SamplingIntegrator):
                 if self.mode == "lt":
                     weight = mi.Float(1.0)
                 else:
-                    pdf_rev = v.pdf_rev(ctx, ds.d, cam & (dvc > 0))
+                    pdf_rev = q_cam[2]
                     cam_pdf_a = w_sens[0] * f["n_px"] * cos_l * f["L2"]
                     w_light = mis(cam_pdf_a / f["n_light"]) * (
                         self._fac("vm", v) + dvcm * self.c_vc + dvc * mis(pdf_rev))
@@ -982,10 +992,9 @@ class VCM(mi.SamplingIntegrator):
                 else:
                     _add_at(light_img, value, pidx, vis)
             # ---------------------- continue (eq. 34-36, the part known at scattering)
-            go = valid & (depth < max_d)
             capped |= valid & (depth >= max_d) & (md == -1)
             out = self._scatter(v, ctx, r, go, depth >= rr_depth, True, ray, beta, dvcm, dvc,
-                                dvm, prev_p, beta_in, medium if media else None)
+                                dvm, prev_p, beta_in, medium if media else None, sampled)
             alive, ray, beta, dvcm, dvc, dvm, prev_p = out[:7]
             if media:
                 med = (out[7],) + med[1:]
@@ -1034,14 +1043,16 @@ class VCM(mi.SamplingIntegrator):
         dr.eval(buf.slot_of)
         return buf, n_stored, int(n_capped[0])
 
-    def _arrive(self, scene, ray, active, med, pcg):
+    def _arrive(self, scene, ray, active, med, pcg, coherent=False):
         """The vertex a sub-path's ``ray`` reaches: (si, bsdf, vertex, valid, the ray of the
         last piece, segment, channel, medium). Without media one intersection (segment,
         channel, medium None); with media (``med``: the loop's medium and channel) the
-        segment's walk (vcm_media.walk), which may end at a medium vertex."""
+        segment's walk (vcm_media.walk), which may end at a medium vertex. ``coherent``:
+        the lanes whose rays are camera rays (Embree's coherent traversal, as Mitsuba's
+        ``path`` asks for them)."""
         media = self._media
         if not media:
-            si = scene.ray_intersect(ray, active)
+            si = scene.ray_intersect(ray, mi.RayFlags.All, coherent, active)
             bsdf = si.bsdf(ray)
             return si, bsdf, Vertex(si, bsdf), active & si.is_valid(), ray, None, None, None
         medium, ch = med[0], (med[1] if media.spectral else mi.UInt32(0))
@@ -1052,7 +1063,7 @@ class VCM(mi.SamplingIntegrator):
         return si, bsdf, v, active & (si.is_valid() | seg.vol), seg.ray, seg, ch, seg.medium
 
     def _scatter(self, v: Vertex, ctx, r, go, rr_on, light, ray, beta, dvcm, dvc, dvm, prev_p,
-                 beta_ref=None, medium=None):
+                 beta_ref=None, medium=None, sampled=None):
         """Continue a sub-path from the vertex ``v`` by BSDF (or phase function) sampling, with
         Russian roulette after rr_depth and the MIS update; lanes that stop keep their state.
         With ``medium`` (media scenes), also returns the medium the new ray travels in.
@@ -1060,8 +1071,12 @@ class VCM(mi.SamplingIntegrator):
         Roulette: light sub-paths survive with q = min(1, max β_new / max β_ref) (the photon
         tracer's rule: their throughput stays about constant; β_ref is β before the segment
         that reached the vertex, so a medium's albedo counts), eye sub-paths with Mitsuba's
-        q = min(max β, 0.95) (β starts at the sensor weight, ~1)."""
-        wo_world, w, pdf, pdf_rev, is_delta = v.sample(ctx, r.next_1d(), r.next_2d(), go)
+        q = min(max β, 0.95) (β starts at the sensor weight, ~1). ``sampled``: the sample
+        (:meth:`Vertex.sample`'s tuple) where the caller drew it already, with the vertex's
+        other BSDF queries."""
+        if sampled is None:
+            sampled = v.sample(ctx, r.next_1d(), r.next_2d(), go)
+        wo_world, w, pdf, pdf_rev, is_delta = sampled
         cos_out = v.c(wo_world)
         beta_new = beta * w
         if light:
@@ -1144,7 +1159,7 @@ class VCM(mi.SamplingIntegrator):
             r = RNG.__new__(RNG)
             r.pcg = pcg
             si, bsdf, v, valid, ray, seg, ch, medium = self._arrive(scene, ray, active, med,
-                                                                    r.pcg)
+                                                                    r.pcg, t == 1)
             if media:
                 vol = v.vol
                 L_vv = med[-1]
@@ -1166,10 +1181,12 @@ class VCM(mi.SamplingIntegrator):
                     w_hit = dr.select(first, 0.0 if hide else 1.0, 0.0)
                 else:
                     kind, pick, pos_pdf, _ = em.get(em.index(ptr), has)
-                    prev = dr.zeros(mi.Interaction3f, n_px)
-                    prev.p = prev_p
-                    ds = mi.DirectionSample3f(scene, si, prev)
-                    env_pdf = scene.pdf_emitter_direction(prev, ds, has & ~valid)
+                    env_pdf = mi.Float(0.0)
+                    if em.has_env:    # (a call of every emitter, traced only where needed)
+                        prev = dr.zeros(mi.Interaction3f, n_px)
+                        prev.p = prev_p
+                        ds = mi.DirectionSample3f(scene, si, prev)
+                        env_pdf = scene.pdf_emitter_direction(prev, ds, has & ~valid)
                     is_area = kind == _AREA
                     pdf_direct = dr.select(is_area, pick * pos_pdf, env_pdf)
                     pdf_emit = dr.select(is_area, pick * pos_pdf * cos_in * dr.inv_pi,
@@ -1194,15 +1211,40 @@ class VCM(mi.SamplingIntegrator):
             inner = valid & (t < max_len) & (not lt_only)
             smooth_lobe = mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
             smooth = inner & ((vol | smooth_lobe) if media else smooth_lobe)
+            sampled = None
             if not lt_only:
-                # ---------------------- next event estimation (eq. 44, 45)
+                # ---------------------- next event estimation (eq. 44, 45) and connections
+                # to light vertices (eq. 40, 41): each technique picks its direction, the
+                # eye vertex's BSDF answers for all of them and samples the continuation
+                # in one call, then each computes its estimate. With media one technique
+                # after another (a shadow's free flights draw from the path's stream).
+                techs = []
                 if self.c_nee and em is not None:
-                    L_uni += self._next_event(scene, v, ctx, r, beta, dvcm, dvc, smooth, ch)
-                # ---------------------- connections to light vertices (eq. 40, 41)
+                    techs.append(("nee", lambda: self._nee_pick(scene, v, r, smooth, dvc)))
                 if self.c_vc and n_verts:
-                    for _ in range(self.connections):
-                        L_conn += self._connect(scene, v, ctx, ctx_l, r, verts, beta,
-                                                dvcm, dvc, smooth, t, n_verts, ch)
+                    techs += [("conn", lambda: self._connect_pick(v, r, verts, smooth, dvc, t,
+                                                                  n_verts))] * self.connections
+                acc = {"nee": L_uni, "conn": L_conn}
+
+                def estimate(kind, pk, q):
+                    if kind == "nee":
+                        acc[kind] += self._next_event(scene, v, pk, q, r, beta, dvcm, dvc, ch)
+                    else:
+                        acc[kind] += self._connect(scene, v, pk, q, ctx_l, r, beta, dvcm, dvc,
+                                                   n_verts, ch)
+                picks = []
+                for kind, pick in techs:
+                    pk = pick()
+                    if media:
+                        estimate(kind, pk, v.queries(ctx, [pk["query"]])[0][0])
+                    else:
+                        picks.append((kind, pk))
+                if not media:
+                    res, sampled = v.queries(ctx, [pk["query"] for _, pk in picks],
+                                             (r.next_1d(), r.next_2d(), inner))
+                    for (kind, pk), q in zip(picks, res):
+                        estimate(kind, pk, q)
+                L_uni, L_conn = acc["nee"], acc["conn"]
                 # ---------------------- merging (eq. 38, 39)
                 grid_v = self._grid_v if media else None
                 if self.c_vm and (grid is not None or grid_v is not None):
@@ -1227,7 +1269,7 @@ class VCM(mi.SamplingIntegrator):
                                                    t) / q_m
             # ---------------------- continue (eq. 34-36, the part known at scattering)
             out = self._scatter(v, ctx, r, inner, t >= rr_depth, False, ray, beta, dvcm, dvc,
-                                dvm, prev_p, None, medium if media else None)
+                                dvm, prev_p, None, medium if media else None, sampled)
             alive, ray, beta, dvcm, dvc, dvm, prev_p = out[:7]
             if media:
                 med = (out[7],) + med[1:-1] + (L_vv,)
@@ -1254,15 +1296,21 @@ class VCM(mi.SamplingIntegrator):
         dr.eval(layers["unidirectional"], layers["connection"], layers["merging"],
                 layers["volume_merging"])
 
-    def _next_event(self, scene, v: Vertex, ctx, rng, beta, dvcm, dvc, smooth, channel=None):
-        """Connection to a light sample (report eq. 44, 45; media: vcm_media.py)."""
-        mis, f, em, media = self.mis, self._f, self._emitters, self._media
-        si = v.si
-        ds, w_em = scene.sample_emitter_direction(v.interaction() if media else si,
-                                                  rng.next_2d(), not media, smooth)
+    def _nee_pick(self, scene, v: Vertex, rng, smooth, dvc) -> dict:
+        """Next event estimation's light sample at ``v`` and the BSDF query it needs
+        (:meth:`Vertex.queries`: f, pdf and reverse pdf towards the light)."""
+        ds, w_em = scene.sample_emitter_direction(v.interaction() if self._media else v.si,
+                                                  rng.next_2d(), not self._media, smooth)
         ok = smooth & (ds.pdf > 0)
-        f_e, pdf_fwd = v.eval_pdf(ctx, ds.d, ok)
-        pdf_rev = v.pdf_rev(ctx, ds.d, ok & (dvc > 0))    # (dVC = 0 at the first vertex)
+        # (dVC = 0 at the first vertex: no reverse pdf needed there)
+        return {"ds": ds, "w_em": w_em, "ok": ok, "query": (ds.d, ok, ok & (dvc > 0))}
+
+    def _next_event(self, scene, v: Vertex, pick, query, rng, beta, dvcm, dvc, channel=None):
+        """Connection to a light sample (report eq. 44, 45; media: vcm_media.py): ``pick``
+        from :meth:`_nee_pick`, ``query`` its BSDF query's answer."""
+        mis, f, em, media = self.mis, self._f, self._emitters, self._media
+        ds, w_em, ok = pick["ds"], pick["w_em"], pick["ok"]
+        f_e, pdf_fwd, pdf_rev = query
         kind, pick, pos_pdf, dir_pdf = em.get(em.index(ds.emitter), ok)
         is_area = kind == _AREA
         is_env = kind == _ENV
@@ -1300,12 +1348,10 @@ class VCM(mi.SamplingIntegrator):
             value = value * tr
         return dr.select(ok & dr.all(dr.isfinite(value), axis=0), value, 0.0)
 
-    def _connect(self, scene, v: Vertex, ctx, ctx_l, rng, verts, beta, dvcm, dvc,
-                 smooth, t_op, n_verts, channel=None):
-        """Connection to one light vertex drawn from the cache (report eq. 40, 41; media:
-        vcm_media.py)."""
-        mis, f, media = self.mis, self._f, self._media
-        si = v.si
+    def _connect_pick(self, v: Vertex, rng, verts, smooth, dvc, t_op, n_verts) -> dict:
+        """One light vertex drawn uniformly from the cache for a connection from ``v``, and
+        the eye vertex's BSDF query it needs (towards the light vertex)."""
+        media = self._media
         nv = dr.opaque(mi.UInt32, n_verts)      # opaque: the cache size changes every iteration
         j = dr.minimum(mi.UInt32(rng.next_1d() * mi.Float(nv)), nv - 1)
         ok = mi.Bool(smooth)
@@ -1326,10 +1372,21 @@ class VCM(mi.SamplingIntegrator):
         dist = dr.sqrt(d2)
         ok &= dist > 0
         dirv = d / dist
-        f_e, pdf_e = v.eval_pdf(ctx, dirv, ok)
-        pdf_e_rev = v.pdf_rev(ctx, dirv, ok & (dvc > 0))   # (only multiplies dVC)
-        f_l, pdf_l = v_l.eval_pdf(ctx_l, -dirv, ok)
-        pdf_l_rev = v_l.pdf_rev(ctx_l, -dirv, ok & (dvc_l > 0))
+        return {"si_l": si_l, "v_l": v_l, "beta_l": beta_l, "dvcm_l": dvcm_l, "dvc_l": dvc_l,
+                "d2": d2, "dirv": dirv, "ok": ok,
+                "query": (dirv, ok, ok & (dvc > 0))}    # (the reverse pdf only multiplies dVC)
+
+    def _connect(self, scene, v: Vertex, pick, query, ctx_l, rng, beta, dvcm, dvc, n_verts,
+                 channel=None):
+        """Connection to the light vertex of ``pick`` (:meth:`_connect_pick`; ``query``: the
+        eye vertex's BSDF towards it) (report eq. 40, 41; media: vcm_media.py)."""
+        mis, f, media = self.mis, self._f, self._media
+        si, si_l, v_l, ok, dirv, d2 = (v.si, pick["si_l"], pick["v_l"], pick["ok"],
+                                       pick["dirv"], pick["d2"])
+        beta_l, dvcm_l, dvc_l = pick["beta_l"], pick["dvcm_l"], pick["dvc_l"]
+        f_e, pdf_e, pdf_e_rev = query
+        (q_l,), _ = v_l.queries(ctx_l, [(-dirv, ok, ok & (dvc_l > 0))])
+        f_l, pdf_l, pdf_l_rev = q_l
         cos_e = v.c(dirv)
         cos_l = v_l.c(dirv)
         # Nearly in either surface's plane: the shadow ray grazes the surface and misses it
@@ -1415,14 +1472,12 @@ class VCM(mi.SamplingIntegrator):
             if limit is not None:
                 ok &= depth_l <= limit
             beta_l, dvcm_l, dvm_l = rec["beta"], rec["dvcm"], rec["dvm"]
-            wo = si.to_local(wi_l)
-            f_e, pdf_e = bsdf.eval_pdf(ctx, si, wo, ok)
-            si_r = mi.SurfaceInteraction3f(si)
-            si_r.wi = wo
-            # Only needed where dVM > 0: not at the first eye vertex, where most queries are.
-            pdf_e_rev = bsdf.pdf(ctx, si_r, si.wi, ok & (dvm > 0))
+            # The reverse pdf is only needed where dVM > 0: not at the first eye vertex,
+            # where most queries are.
+            ((f_e, pdf_e, pdf_e_rev),), _ = VM.bsdf_queries(bsdf, ctx, si,
+                                                            [(wi_l, ok, ok & (dvm > 0))])
             # BSDF.eval returns f·|cos θ_o|; the density estimate needs f alone.
-            f_e = f_e / dr.maximum(dr.abs(mi.Frame3f.cos_theta(wo)), 1e-6)
+            f_e = f_e / dr.maximum(dr.abs(dr.dot(wi_l, si.sh_frame.n)), 1e-6)
             w_light = dvcm_l * f["vc"] + dvm_l * mis(pdf_e)
             w_cam = dvcm * f["vc"] + dvm * mis(pdf_e_rev)
             value = f_e * beta_l / (1.0 + w_light + w_cam)

@@ -188,6 +188,43 @@ def shadow(scene, o, d, dist, medium, pcg, channel, active, heterogeneous: bool)
     return dr.select(active, tr, 0.0), tau
 
 
+def bsdf_queries(bsdf, ctx, si, dirs, sample=None):
+    """Several BSDF queries at one surface vertex in ONE call of its BSDF.
+
+    ``dirs``: (world direction d, active, reverse active) triples; for each, (f |cos θ|,
+    pdf, reverse pdf) of scattering into d, the reverse pdf (of sampling the direction
+    back to the previous vertex when arriving from d) zero where its mask is off.
+    ``sample``: (u1, u2, active): BSDF sampling with its reverse pdf, (BSDFSample3f,
+    weight, reverse pdf); for a delta lobe the reverse pdf is the forward one.
+
+    Each BSDF method called on a pointer array compiles to an indirect call of its own,
+    and in a sub-path's loop each such call spills and reloads the loop's live state
+    round it; one ``dr.dispatch`` whose body makes all of a vertex's calls on the one
+    instance pays that once (bench/bench_speed.py: the note of issue 12)."""
+    wos = tuple(si.to_local(d) for d, _, _ in dirs)
+    masks = tuple(m for _, m, _ in dirs)
+    revs = tuple(r for _, _, r in dirs)
+
+    def body(self, si, wos, masks, revs, s_args):
+        out = []
+        for wo, m, rv in zip(wos, masks, revs):
+            f, pdf = self.eval_pdf(ctx, si, wo, m)
+            si_r = mi.SurfaceInteraction3f(si)
+            si_r.wi = wo
+            out.append((f, pdf, self.pdf(ctx, si_r, si.wi, rv)))
+        if not s_args:
+            return tuple(out), ()
+        u1, u2, m = s_args
+        bs, w = self.sample(ctx, si, u1, u2, m)
+        delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+        si_r = mi.SurfaceInteraction3f(si)
+        si_r.wi = bs.wo
+        rev = dr.select(delta, bs.pdf, self.pdf(ctx, si_r, si.wi, m & ~delta))
+        return tuple(out), (bs, w, rev)
+
+    return dr.dispatch(bsdf, body, si, wos, masks, revs, tuple(sample or ()))
+
+
 class Vertex:
     """A sub-path vertex: on a surface (``si``, ``bsdf``) or, in media scenes, at a medium
     collision (lanes ``vol``: ``mei``, its phase function). What the techniques ask of a
@@ -235,6 +272,24 @@ class Vertex:
         if self.media:
             pdf = dr.select(self.vol, self.phase_rev(d, active & self.vol), pdf)
         return pdf
+
+    def queries(self, ctx, dirs, sample=None):
+        """``dirs``' (f, pdf, reverse pdf) (:func:`bsdf_queries`'s triples) and, with
+        ``sample`` = (u1, u2, active), a scattering sample as :meth:`sample` returns it;
+        without media in one BSDF call, with media one call per query (a medium
+        vertex's phase function too)."""
+        if self.media:
+            res = []
+            for d, m, rv in dirs:
+                f, pdf = self.eval_pdf(ctx, d, m)
+                res.append((f, pdf, self.pdf_rev(ctx, d, rv)))
+            return res, (self.sample(ctx, *sample) if sample else None)
+        res, s = bsdf_queries(self.bsdf, ctx, self.si, dirs, sample)
+        if not sample:
+            return list(res), None
+        bs, w, rev = s
+        return list(res), (self.si.to_world(bs.wo), w, bs.pdf, rev,
+                           mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta))
 
     def phase_rev(self, d, active):
         mei_r = mi.MediumInteraction3f(self.mei)
