@@ -69,7 +69,10 @@ class BeamGrid:
     """
 
     def __init__(self, positions: mi.Point3f, radii: mi.Float, cell_size: float | None = None):
-        P = np.asarray(dr.detach(positions).numpy(), dtype=np.float64).reshape(3, -1)
+        # Component by component: converting the Point3f at once runs a kernel that
+        # interleaves its components at offsets baked in (a new kernel per point count).
+        P = np.stack([np.asarray(dr.detach(c).numpy(), dtype=np.float64).reshape(-1)
+                      for c in (positions.x, positions.y, positions.z)])
         R = np.asarray(dr.detach(mi.Float(radii)).numpy(), dtype=np.float64).reshape(-1)
         n = P.shape[1]
         if R.shape[0] != n:
