@@ -422,15 +422,19 @@ def test_changing_radius_or_grid_compiles_no_new_kernel():
         rk, kc = grid.knn(q, k, 2 * r)
         dr.eval(acc, cnt, rk, kc, grid.count(q, r))
 
-    run(HashGrid(point3f(P), 0.1), 0.05, 5)
-    g2 = HashGrid(point3f(P[:1500] * 2.0), 0.3, table_size=4096)
+    # Compared by IR hash: cache_hit is also true for a kernel an earlier process left in
+    # Dr.Jit's disk cache (a baked value met before would go unseen).
     with dr.scoped_set_flag(dr.JitFlag.KernelHistory):
         dr.kernel_history_clear()
+        run(HashGrid(point3f(P), 0.1), 0.05, 5)
+        first = {h["hash"] for h in dr.kernel_history([dr.KernelType.JIT])}
+        g2 = HashGrid(point3f(P[:1500] * 2.0), 0.3, table_size=4096)
+        dr.kernel_history_clear()   # (the queries are checked, not the build)
         run(g2, 0.13, 7)  # other radius, k, cell size, table size, origin, point count
         hist = dr.kernel_history([dr.KernelType.JIT])
     assert hist, "kernel history captured nothing"
-    misses = [h for h in hist if not h.get("cache_hit", False)]
-    assert not misses, f"{len(misses)} of {len(hist)} kernels recompiled"
+    misses = [h for h in hist if h["hash"] not in first and h["size"] > 1]
+    assert not misses, f"{len(misses)} of {len(hist)} kernels new"
 
 
 def test_warns_when_cells_reach_position_precision():

@@ -305,16 +305,20 @@ def test_photonmapper_compiles_no_kernel_in_a_second_render(het):
     gc.collect()   # (as in test_no_kernel_compiled_after_the_first_iteration)
     scene = mi.load_dict(fog_box(res=8, het=het))
     props = {**PM_SMALL, "global_photons": 10_000, "volume_photons": 10_000}
-    mi.render(scene, integrator=mi.load_dict(props), spp=1, seed=0)
+    # Compared by IR hash (as render_utils.assert_no_kernels_after_first_iteration): Dr.Jit's
+    # cache_hit is also true for a kernel an earlier process left in the disk cache, so a
+    # size baked into a kernel went unseen wherever an earlier run had met that size.
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     try:
         dr.kernel_history()
+        mi.render(scene, integrator=mi.load_dict(props), spp=1, seed=0)
+        first = {k["hash"] for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT}
         mi.render(scene, integrator=mi.load_dict(props), spp=1, seed=1)
-        compiled = [k for k in dr.kernel_history()
-                    if k.get("type") == dr.KernelType.JIT and not k.get("cache_hit")]
+        new = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT
+               and k["size"] > 1 and k["hash"] not in first]
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
-    assert not compiled, [(k.get("size"), k.get("operation_count")) for k in compiled]
+    assert not new, [(k.get("size"), k.get("operation_count")) for k in new]
 
 
 def test_photonmapper_single_scattering_converges_to_quadrature():
@@ -547,17 +551,7 @@ def test_no_kernel_compiled_after_the_first_iteration(het):
     # instances alive: a kernel would recompile for that, not for this render.
     gc.collect()
     scene = mi.load_dict(fog_box(res=8, het=het))
-    integ = mi.load_dict({"type": "sppm", "photon_count": 20_000, "iterations": 3})
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    try:
-        dr.kernel_history()
-        compiled = []
-
-        def cb(i, snap, st):
-            compiled.append(sum(1 for k in dr.kernel_history()
-                                if k.get("type") == dr.KernelType.JIT and not k.get("cache_hit")))
-        integ.callback = cb
-        mi.render(scene, integrator=integ, seed=5)
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, False)
-    assert compiled[1:] == [0, 0], compiled
+    # (By IR hash, not cache_hit, which a kernel in the disk cache also passes.)
+    from render_utils import assert_no_kernels_after_first_iteration
+    assert_no_kernels_after_first_iteration(
+        scene, mi.load_dict({"type": "sppm", "photon_count": 20_000}), spp=3)

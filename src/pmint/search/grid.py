@@ -591,7 +591,7 @@ class HashGrid:
         # the first bracket at 0 inclusive); k - kk points lie at or below lo.
         lo = dr.full(mi.Float, -1.0, n_q)
         hi = rm * rm
-        kk = dr.full(mi.UInt32, k, n_q)
+        kk = dr.opaque(mi.UInt32, k, n_q)   # (a literal k: a first-pass kernel per k)
         k_op = dr.opaque(mi.UInt32, k)  # a literal k would recompile for every k
         r_k = dr.zeros(mi.Float, n_q)
         cnt = dr.zeros(mi.UInt32, n_q)
