@@ -218,7 +218,7 @@ def test_emission_samples_only_change_the_emission():
     ref = ref64.reshape(32, 2, 32, 2, 3).mean(axis=(1, 3))
     base = {"type": "photonmapper", "global_photons": 20_000, "caustic_photons": 40_000,
             "direct_samples": 1, "glossy_samples": 1}
-    one = render(scene, base, spp=16, seed=3)
+    one = render(scene, {**base, "emission_samples": 1}, spp=16, seed=3)
     many = render(scene, {**base, "emission_samples": 16}, spp=16, seed=3)
     lit = ref.max(axis=2) > 1.0
     assert lit.sum() >= 10
@@ -231,3 +231,21 @@ def test_emission_samples_only_change_the_emission():
     assert abs(many[lit].mean() / ref[lit].mean() - 1) < 0.05
     with pytest.raises(Exception, match="'emission_samples' must be"):
         mi.load_dict({**base, "emission_samples": 0})
+
+
+
+@pytest.mark.parametrize("sampler", ["stratified", "ldsampler", "multijitter"])
+def test_passes_of_any_sample_count_with_a_sampler_that_rounds_counts(sampler):
+    """A pass of 7 rays per pixel (the (K - 1) spp emission-only rays of K = 8 at 1 spp)
+    under a sensor sampler that takes only some counts (squares, powers of two) has exactly
+    7 rays per pixel, each in its own pixel (it raised Mitsuba's "sample_count should be a
+    multiple of samples_per_wavefront"; the support matrix renders such sensors)."""
+    import drjit as dr
+    from pmint.integrators.common import Film
+    sensor = mi.load_dict({"type": "perspective", "sampler": {"type": sampler, "sample_count": 4},
+                           "film": {"type": "hdrfilm", "width": 5, "height": 3,
+                                    "rfilter": {"type": "box"}}})
+    _, ray, _, pos = Film(sensor).camera_rays(0, 3, 7)
+    assert dr.width(ray.o) == 7 * 15
+    pix = np.floor(np.array(pos)).astype(int)          # (2, n): the pixel of each ray
+    assert (pix[1] * 5 + pix[0] == np.repeat(np.arange(15), 7)).all()

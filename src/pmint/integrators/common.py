@@ -62,6 +62,11 @@ class Film:
         """
         sampler = self.sensor.sampler().clone()
         sampler.set_sample_count(spp)
+        if sampler.sample_count() != spp:
+            # The sensor's sampler takes only some counts (stratified and ldsampler: squares
+            # or powers of two, ...) and rounded this one: this pass's samples are
+            # independent ones (e.g. photonmapper's (K - 1) spp emission-only rays).
+            sampler = mi.load_dict({"type": "independent", "sample_count": spp})
         sampler.set_samples_per_wavefront(spp)
         sampler.seed(dr.opaque(mi.UInt32, seed_hash(seed, pass_index, 0xCA3E)), self.n_pixels * spp)
         ray, weight, pos = _sample_rays(self.sensor, sampler, spp)
