@@ -6,8 +6,12 @@ process; `path` gets as many samples per pixel as fit in photonmapper's wall tim
 and for the floor (where the caustic is), and the ratios. Kernel compilation is
 excluded (each configuration is run once before it is timed).
 
-    .venv/bin/python bench/bench_photonmapper.py [--scene cornell-box-spheres] [--spp 1024]
-                                                 [--emission-samples 8]
+    .venv/bin/python bench/bench_photonmapper.py [--scene cornell-box-spheres] [--spp 256]
+                                                 [--emission-samples K] [--direct-samples D]
+                                                 [--glossy-samples G] [--global-photons N]
+                                                 [--caustic-photons N]
+
+(unset: the integrator's defaults).
 """
 import argparse
 import time
@@ -30,12 +34,13 @@ def timed_render(scene, integrator, spp, seed):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="cornell-box-spheres")
-    ap.add_argument("--spp", type=int, default=1024, help="photonmapper camera samples per pixel")
-    ap.add_argument("--glossy-samples", type=int, default=1)
-    ap.add_argument("--direct-samples", type=int, default=1)
-    ap.add_argument("--global-photons", type=int, default=200_000)
-    ap.add_argument("--caustic-photons", type=int, default=400_000)
-    ap.add_argument("--emission-samples", type=int, default=8,
+    ap.add_argument("--spp", type=int, default=256, help="photonmapper camera samples per pixel")
+    # Unset: the integrator's defaults.
+    ap.add_argument("--glossy-samples", type=int, default=None)
+    ap.add_argument("--direct-samples", type=int, default=None)
+    ap.add_argument("--global-photons", type=int, default=None)
+    ap.add_argument("--caustic-photons", type=int, default=None)
+    ap.add_argument("--emission-samples", type=int, default=None,
                     help="photonmapper emission-only camera rays per camera sample (1: classic)")
     a = ap.parse_args()
     mi.set_variant("llvm_ad_rgb")
@@ -46,10 +51,12 @@ def main():
     res = ref.shape[0]
     scene = mi.load_file(str(reference_dir().parent / "scenes" / f"{a.scene}.xml"),
                          res=str(res), integrator="path")
-    pm = mi.load_dict({"type": "photonmapper", "global_photons": a.global_photons,
-                       "caustic_photons": a.caustic_photons, "direct_samples": a.direct_samples,
-                       "glossy_samples": a.glossy_samples,
-                       "emission_samples": a.emission_samples})
+    given = {k: v for k, v in (("global_photons", a.global_photons),
+                               ("caustic_photons", a.caustic_photons),
+                               ("direct_samples", a.direct_samples),
+                               ("glossy_samples", a.glossy_samples),
+                               ("emission_samples", a.emission_samples)) if v is not None}
+    pm = mi.load_dict({"type": "photonmapper", **given})
     path = mi.load_dict({"type": "path", "max_depth": 64})
     timed_render(scene, pm, a.spp, 0)              # compile
     img_pm, t_pm = timed_render(scene, pm, a.spp, 1)
@@ -64,9 +71,9 @@ def main():
     floor[int(res * 0.75):] = True
     print(f"scene {a.scene} at {res}x{res}, reference: {info['integrator']['type']} "
           f"{info.get('spp_total')} spp")
-    print(f"photonmapper: {a.spp} spp x ({a.direct_samples} direct + {a.glossy_samples} gather"
-          f", {a.emission_samples} emission rays), "
-          f"{a.global_photons} + {a.caustic_photons} photon paths, {t_pm:.2f} s")
+    print(f"photonmapper: {a.spp} spp x ({pm.direct_samples} direct + {pm.glossy_samples} "
+          f"gather, {pm.emission_samples} emission rays), "
+          f"{pm.global_photons} + {pm.caustic_photons} photon paths, {t_pm:.2f} s")
     print(f"path        : {spp_path} spp, {t_path:.2f} s")
     everything = np.ones_like(lit)
     for name, m in (("image", everything), ("no emitter", ~lit), ("floor rows", floor & ~lit)):

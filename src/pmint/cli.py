@@ -232,7 +232,7 @@ def cmd_render(args) -> int:
 
 def cmd_demo(args) -> int:
     args.scene = DEMO_SCENE
-    args.spp = args.spp or 4   # a few seconds on 2 cores at the scene's 128 x 128
+    args.spp = args.spp or 32   # ~5 s on 2 cores at the scene's 128 x 128
     args.integrator = args.integrator or None
     return cmd_render(args)
 

@@ -52,8 +52,9 @@ TIME_TOLERANCE = 0.15
 #: Parameters an integrator gets unless the caller overrides them (``integrator_params``).
 #: Every integrator also gets the scene's ``$max_depth`` default, as the scene XML gives it.
 DEFAULT_PARAMS: dict[str, dict] = {
-    # 16 emitter and 32 gather samples per camera vertex make one spp costly; at equal time
-    # more spp with fewer samples each anti-alias better for the same noise.
+    # The photonmapper's own defaults too (at equal time more spp with few shading samples
+    # each anti-alias better for the same noise than Jensen's 16 and 32); named here so that
+    # the comparison's records say which it used.
     "photonmapper": {"direct_samples": 1, "glossy_samples": 2},
     "sppm": {},
     "ppm": {},

@@ -122,11 +122,11 @@ class PhotonMapper(mi.SamplingIntegrator):
        - Density-estimation kernel: ``box``, ``cone`` or ``epanechnikov``. (Default: box)
      * - direct_samples
        - |int|
-       - Emitter samples for direct illumination per camera vertex. (Default: 16)
+       - Emitter samples for direct illumination per camera vertex. (Default: 1)
      * - glossy_samples
        - |int|
        - BSDF samples per camera vertex: final-gather rays, which also serve as the
-         BSDF-sampling technique of direct illumination. (Default: 32)
+         BSDF-sampling technique of direct illumination. (Default: 2)
      * - final_gather
        - |bool|
        - When false, show the global map's estimate at the first non-delta vertex
@@ -166,7 +166,15 @@ class PhotonMapper(mi.SamplingIntegrator):
          first of which is also shaded, each weighted 1/K. Those pixels are where the
          error of an equal-time render sits (anti-aliasing of a bright light edge), and an
          emission-only ray costs a small part of a shaded one. 1 is the classic algorithm.
-         (Default: 1)
+         (Default: 8)
+
+    The defaults are for a render of many camera samples per pixel (``spp``): each sample
+    shades its vertex with 1 emitter sample and 2 gather rays, so the samples that
+    anti-alias the image also average direct light and final gathering. Jensen's classic
+    16 emitter samples and 32 gather rays per vertex (and ``emission_samples`` 1) make one
+    sample 14 times as costly; at equal time on the glass/chrome box (bench/bench_photonmapper.py)
+    they gave 5.6 times the RMSE of Mitsuba's ``path`` at 1 s, where these defaults give
+    0.6-0.7 times it at 3-12 s (0.57-0.65 on the floor, where the caustic is).
 
     ``spp`` of ``mi.render`` is the number of camera samples per pixel. Both maps are
     traced once per render call with seeds derived from its ``seed``. What the scene
@@ -213,15 +221,15 @@ class PhotonMapper(mi.SamplingIntegrator):
         self.volume_lookup_radius = p.float("volume_lookup_radius", 0.05, 0.0, 1e3, min_open=True)
         self.volume_direct = p.choice("volume_direct", "photons", ("photons", "emitter"))
         self.kernel = p.choice("kernel", "box", KERNELS)
-        self.direct_samples = p.int("direct_samples", 16, 0)
-        self.glossy_samples = p.int("glossy_samples", 32, 0)
+        self.direct_samples = p.int("direct_samples", 1, 0)
+        self.glossy_samples = p.int("glossy_samples", 2, 0)
         self.final_gather = p.bool("final_gather", True)
         self.gather_lookup = p.choice("gather_lookup", "precomputed", ("precomputed", "radius"))
         self.max_depth = p.int("max_depth", -1, 1, allow_infinite=True)
         self.rr_depth = p.int("rr_depth", 1, 1)
         self.max_specular_depth = p.int("max_specular_depth", 8, 0)
         self.hide_emitters = p.bool("hide_emitters", False)
-        self.emission_samples = p.int("emission_samples", 1, 1, 1024)
+        self.emission_samples = p.int("emission_samples", 8, 1, 1024)
         p.finish()
         #: What the last render built and left out (for users and tests).
         self.stats: dict = {}
