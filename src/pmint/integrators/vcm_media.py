@@ -197,10 +197,9 @@ def bsdf_queries(bsdf, ctx, si, dirs, sample=None):
     ``sample``: (u1, u2, active): BSDF sampling with its reverse pdf, (BSDFSample3f,
     weight, reverse pdf); for a delta lobe the reverse pdf is the forward one.
 
-    Each BSDF method called on a pointer array compiles to an indirect call of its own,
-    and in a sub-path's loop each such call spills and reloads the loop's live state
-    round it; one ``dr.dispatch`` whose body makes all of a vertex's calls on the one
-    instance pays that once. Measured (llvm_ad_rgb, 2 cores): six BSDF queries on 262 K
+    Each BSDF method called on a pointer array compiles to an indirect call of its own;
+    one ``dr.dispatch`` whose body makes all of a vertex's calls on the one instance is
+    one such call. Measured (llvm_ad_rgb, 2 cores): six BSDF queries on 262 K
     lanes of the glass/chrome box took 1.9 ms as six calls, 0.65 ms as one dispatch; a
     bdpt iteration 3-6 % less (bench/bench_speed.py --baseline)."""
     wos = tuple(si.to_local(d) for d, _, _ in dirs)
