@@ -1305,11 +1305,11 @@ class VCM(mi.SamplingIntegrator):
         # (dVC = 0 at the first vertex: no reverse pdf needed there)
         return {"ds": ds, "w_em": w_em, "ok": ok, "query": (ds.d, ok, ok & (dvc > 0))}
 
-    def _next_event(self, scene, v: Vertex, pick, query, rng, beta, dvcm, dvc, channel=None):
-        """Connection to a light sample (report eq. 44, 45; media: vcm_media.py): ``pick``
+    def _next_event(self, scene, v: Vertex, nee, query, rng, beta, dvcm, dvc, channel=None):
+        """Connection to a light sample (report eq. 44, 45; media: vcm_media.py): ``nee``
         from :meth:`_nee_pick`, ``query`` its BSDF query's answer."""
         mis, f, em, media = self.mis, self._f, self._emitters, self._media
-        ds, w_em, ok = pick["ds"], pick["w_em"], pick["ok"]
+        ds, w_em, ok = nee["ds"], nee["w_em"], nee["ok"]
         f_e, pdf_fwd, pdf_rev = query
         kind, pick, pos_pdf, dir_pdf = em.get(em.index(ds.emitter), ok)
         is_area = kind == _AREA
