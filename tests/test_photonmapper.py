@@ -34,7 +34,11 @@ def analytic_point_plane(scene, I, h, albedo, blur=0.0):
 def test_point_light_over_plane(final_gather):
     I, h, rho = 10.0, 1.0, 0.5
     scene = mi.load_dict(point_over_plane(I, h, rho))
-    integ = {"type": "photonmapper", "final_gather": final_gather, "global_photons": 2_000_000,
+    # With final gathering the photons meet no gather ray (the plane has no indirect light:
+    # they all leave to the empty sky), so 2 M of them (23 s, most of it the irradiance
+    # precomputation at every 4th photon) would change nothing but the time.
+    integ = {"type": "photonmapper", "final_gather": final_gather,
+             "global_photons": 20_000 if final_gather else 2_000_000,
              "lookup_size": 0, "global_lookup_radius": 0.002, "min_photons": 0,
              "direct_samples": 4, "glossy_samples": 1}
     spp = 16
