@@ -248,7 +248,9 @@ class Vertex:
         return dr.select(self.vol, self.sig, cos) if self.media else cos
 
     def eval(self, ctx, d, active):
-        """f of scattering into the world direction ``d`` (BSDF times |cos θ|, or phase)."""
+        """f of scattering into the world direction ``d`` (BSDF times |cos θ|, or phase).
+        vcm.py now asks :meth:`queries`; this stays for the vcm.py of earlier commits,
+        which ``bench/bench_speed.py --baseline`` loads beside this module."""
         f = self.bsdf.eval(ctx, self.si, self.si.to_local(d), self._surf(active))
         if self.media:
             fv, _ = self.phase.eval_pdf(phase_context(), self.mei, d, active & self.vol)
