@@ -22,7 +22,8 @@ against ``scipy.spatial.cKDTree.query(k=50, workers=2)`` on the same data (``dis
 photonmapper's final-gather lookups (``estimators.cached_radiance``: the precomputed irradiance
 of Christensen 1999) on an irradiance cache built by the photonmapper's own ``build_maps`` on
 ``scenes/cornell-box-spheres.xml``, at the hits of cosine-distributed rays leaving cache points
-(where gather rays land). Both print the per-kernel times of Dr.Jit's kernel history. ``--baseline old_grid.py`` times
+(where gather rays land): as ``cached_radiance`` runs them, sorted into grid-slot order, and
+in the hits' order (``cache_lookup`` directly, what the photonmapper did until 2026-12-22). Both print the per-kernel times of Dr.Jit's kernel history. ``--baseline old_grid.py`` times
 an older copy of ``src/pmint/search/grid.py`` beside this tree's, interleaved in one process.
 """
 
@@ -193,7 +194,8 @@ def bench_knn(n, nq, repeats, grids, k=50):
 def bench_cache(n_lookups, repeats, scene_file, grids):
     """The photonmapper's final-gather lookups (precomputed irradiance), standalone."""
     import dataclasses
-    from pmint.estimators import cached_radiance
+    from pmint.estimators import CACHE_NORMAL_BITS, cache_lookup, cached_radiance
+    from pmint.tracing.records import oct_decode
     scene = mi.load_file(scene_file)
     pm = mi.load_dict({"type": "photonmapper"})
     t0 = time.perf_counter()
@@ -209,7 +211,7 @@ def bench_cache(n_lookups, repeats, scene_file, grids):
     rng = np.random.default_rng(5)
     pick = mi.UInt32(rng.integers(0, m, n_lookups).astype(np.uint32))
     o = dr.gather(mi.Point3f, cache.position, pick)
-    nrm = dr.gather(mi.Normal3f, cache.normal, pick)
+    nrm = mi.Normal3f(oct_decode(dr.gather(mi.UInt32, cache.normal_code, pick), CACHE_NORMAL_BITS))
     s = mi.Point2f(mi.Float(rng.random(n_lookups, dtype=np.float32)),
                    mi.Float(rng.random(n_lookups, dtype=np.float32)))
     d = mi.Frame3f(nrm).to_world(mi.warp.square_to_cosine_hemisphere(s))
@@ -218,28 +220,33 @@ def bench_cache(n_lookups, repeats, scene_file, grids):
     dr.eval(si, valid)
     nv = dr.count(valid)[0]
     cases = []
-    for gname, cls in grids:
-        # The cache's own grid rebuilt by this class (as precompute_irradiance builds it).
+
+    def f_pm():
+        L, found = cached_radiance(cache, si, si.bsdf(), valid)
+        dr.eval(L, found)
+        return found
+    cases.append(("photonmapper's: slot order", f_pm))
+
+    def f_hit_order():
+        # What cached_radiance did until 2026-12-22: the lookups in the order of the hits.
+        n_view = dr.mulsign(si.n, dr.dot(si.n, si.to_world(si.wi)))
+        E, w = cache_lookup(cache, si.p, n_view, valid)
+        albedo = si.bsdf().eval_diffuse_reflectance(si, valid)
+        found = valid & (w > 0)
+        L = dr.select(found, albedo * dr.inv_pi * E / dr.maximum(w, 1.0), 0.0)
+        dr.eval(L, found)
+        return found
+    cases.append(("hit order", f_hit_order))
+    for gname, cls in grids[:-1]:
+        # A baseline grid class over the same cache (indexed: fn gets original indices,
+        # which are the cache arrays' order).
         c2 = dataclasses.replace(cache, grid=cls(cache.position, cache.radius))
 
         def f(c2=c2):
             L, found = cached_radiance(c2, si, si.bsdf(), valid)
             dr.eval(L, found)
             return found
-        cases.append((gname, f))
-    # The change proposed for estimators.precompute_irradiance: the cache's grid index-free,
-    # its normals and irradiance permuted into grid order (fn's j is then a sorted position).
-    g3 = grids[-1][1](cache.position, cache.radius, index=False)
-    n3, e3 = g3.permute((cache.normal, cache.irradiance))
-    dr.eval(n3, e3)
-    g3.release_order()
-    c3 = dataclasses.replace(cache, position=g3.points, normal=n3, irradiance=e3, grid=g3)
-
-    def f3():
-        L, found = cached_radiance(c3, si, si.bsdf(), valid)
-        dr.eval(L, found)
-        return found
-    cases.append(("current, index-free cache", f3))
+        cases.append((gname + " grid, slot order", f))
     best = {}
     for _, f in cases:
         f()

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
-from .tracing.records import unpack_depth, unpack_normal
+from .tracing.records import oct_decode, oct_encode, unpack_depth, unpack_normal
 from .tracing.transport import diffuse_only, has_smooth_transmission
 
 KERNELS = ("box", "cone", "epanechnikov")
@@ -203,11 +203,20 @@ def knn_radius(grid, p, k: int, r_max: float, active=True, r_guess: float | None
 
 @dataclass
 class IrradianceCache:
-    position: object   # mi.Point3f of the chosen photons
-    normal: object     # mi.Normal3f, turned to the side light arrived from
+    position: object   # mi.Point3f of the chosen photons, in grid order
+    normal_code: object  # mi.UInt32, octahedral normal turned to the side light arrived from
     irradiance: object # mi.Spectrum E at each point
-    grid: object       # HashGrid over the points
+    grid: object       # HashGrid over the points (index-free: the arrays are in its order)
     radius: float      # lookup radius (about `points_per_lookup` points at mean density)
+
+    @property
+    def normal(self) -> mi.Normal3f:
+        return oct_decode(self.normal_code, CACHE_NORMAL_BITS)
+
+
+#: Bits per octahedral coordinate of a cache point's normal (one 4-byte gather per point in
+#: a lookup instead of three; 2^-15 steps, far finer than the lookup's cos > 0.7 test).
+CACHE_NORMAL_BITS = 16
 
 
 def _is_cache_point(j, stride: int):
@@ -263,10 +272,25 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     # The cache in grid order, its grid index-free: a lookup reads a cell's points, normals
     # and irradiance from neighbouring memory, and the grid keeps no order (4 B per point less).
     grid = HashGrid(p, radius, index=False)
-    n_o, E = grid.permute((n_o, E))
-    dr.eval(n_o, E)
+    code, E = grid.permute((oct_encode(n_o, CACHE_NORMAL_BITS), E))
+    dr.eval(code, E)
     grid.release_order()
-    return IrradianceCache(grid.points, n_o, E, grid, radius)
+    return IrradianceCache(grid.points, code, E, grid, radius)
+
+
+def cache_lookup(cache: IrradianceCache, p, n_view, active=True):
+    """(ΣE, count): the irradiance of the cache points within the lookup radius of ``p``
+    whose normal is within ~45° of ``n_view``, in the order the queries come (one range
+    query: may run inside a symbolic loop)."""
+    def average(j, d2, mask):
+        nj = oct_decode(dr.gather(mi.UInt32, cache.normal_code, j, mask), CACHE_NORMAL_BITS)
+        ok = mask & (dr.dot(nj, n_view) > 0.7)
+        return (dr.select(ok, dr.gather(mi.Spectrum, cache.irradiance, j, ok), 0.0),
+                dr.select(ok, 1.0, 0.0))
+
+    (E, w), _ = cache.grid.range_query(p, cache.radius, average,
+                                       (mi.Spectrum(0.0), mi.Float(0.0)), active)
+    return E, w
 
 
 def cached_radiance(cache: IrradianceCache, si, bsdf, active=True):
@@ -274,17 +298,23 @@ def cached_radiance(cache: IrradianceCache, si, bsdf, active=True):
 
     ``found`` is false where no cached point lies within the lookup radius (sparse
     photons); callers must estimate those lanes otherwise, or the image darkens there.
+
+    The lookups run in grid-slot order (``HashGrid.coherent_order``), so neighbouring SIMD
+    lanes read the same cells: final-gather hits arrive scattered over the scene, and in
+    that order a lookup was memory-bound (bench/bench_grid.py ``--cache-lookups``: 2.4x
+    the rate with the sort, gathers and scatter back included). Evaluates (a sort).
     """
+    n = dr.width(si.p)
+    act = mi.Bool(active) & dr.full(mi.Bool, True, n)
     n_view = dr.mulsign(si.n, dr.dot(si.n, si.to_world(si.wi)))
-
-    def average(j, d2, mask):
-        nj = dr.gather(mi.Normal3f, cache.normal, j, mask)
-        ok = mask & (dr.dot(nj, n_view) > 0.7)
-        return (dr.select(ok, dr.gather(mi.Spectrum, cache.irradiance, j, mask), 0.0),
-                dr.select(ok, 1.0, 0.0))
-
-    (E, w), _ = cache.grid.range_query(si.p, cache.radius, average,
-                                       (mi.Spectrum(0.0), mi.Float(0.0)), active)
-    albedo = bsdf.eval_diffuse_reflectance(si, active)
-    found = active & (w > 0)
+    albedo = bsdf.eval_diffuse_reflectance(si, act)
+    p = dr.select(act, si.p, 0.0)
+    dr.eval(p, n_view, act, albedo)
+    perm = cache.grid.coherent_order(p)
+    g = lambda x: dr.gather(type(x), x, perm)  # noqa: E731
+    E_s, w_s = cache_lookup(cache, g(p), g(n_view), g(act))
+    E, w = dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
+    dr.scatter(E, E_s, perm)
+    dr.scatter(w, w_s, perm)
+    found = act & (w > 0)
     return dr.select(found, albedo * dr.inv_pi * E / dr.maximum(w, 1.0), 0.0), found
