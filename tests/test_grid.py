@@ -194,8 +194,9 @@ SETS = {"uniform": uniform, "clustered": clustered, "duplicates": duplicates,
         "plane": plane, "offset": offset, "tiny": tiny}
 
 
+@pytest.mark.parametrize("scan", [0, 2, 3])
 @pytest.mark.parametrize("name", list(SETS))
-def test_range_query_matches_brute_force(name):
+def test_range_query_matches_brute_force(name, scan):
     rng = np.random.default_rng(sum(map(ord, name)))
     P = SETS[name](rng)
     cell = 0.1
@@ -204,13 +205,46 @@ def test_range_query_matches_brute_force(name):
     Q = queries(rng, P, cell)
     w = rng.random(len(P)).astype(np.float32)
     for r in (0.05, 0.031, 0.17):  # r = cell/2, smaller, larger than cell/2 (3-4 cells)
-        check_range(grid, P, Q, r, w)
+        check_range(grid, P, Q, r, w, scan=scan)
     # SPPM-style per-query radii up to twice cell / 2.
     radii = (rng.random(len(Q)) * 0.1).astype(np.float32)
-    cnt = check_range(grid, P, Q, radii, w)
+    cnt = check_range(grid, P, Q, radii, w, scan=scan)
     np.testing.assert_array_equal(grid.count(point3f(Q), mi.Float(radii)).numpy(), cnt)
     if name == "duplicates":
         assert cnt.max() >= 30  # tied copies really were counted together
+
+
+@pytest.mark.parametrize("index", [True, False])
+def test_scan_gives_the_same_sums_bit_for_bit_and_position_the_point(index):
+    """``scan`` only changes how many points an iteration looks at: every point inside is
+    still summed once, in the same order, so the sums are bit-identical to scan 0's; with
+    ``position`` the callback's x is the point's stored position."""
+    rng = np.random.default_rng(21)
+    P = clustered(rng)
+    grid = HashGrid(point3f(P), 0.1, index=index)
+    data = mi.Float(rng.random(len(P)).astype(np.float32))
+    pos = point3f(P)
+    if not index:
+        data, pos = grid.permute((data, pos))
+        grid.release_order()
+    Q = queries(rng, P, 0.1)
+    radii = mi.Float((rng.random(len(Q)) * 0.12).astype(np.float32))
+
+    def fn(j, d2, m, x):
+        # a sum whose float rounding depends on the order of the terms
+        wj = dr.gather(mi.Float, data, j, m)
+        return (wj * 1e3 + dr.sqrt(d2), mi.Float(dr.squared_norm(x - dr.gather(mi.Point3f, pos, j, m))))
+
+    out = {}
+    for scan in (0, 1, 2, 4):
+        (acc, off), cnt = grid.range_query(point3f(Q), radii, fn, (mi.Float(0.0), mi.Float(0.0)),
+                                           position=True, scan=scan)
+        out[scan] = (acc.numpy(), cnt.numpy())
+        assert np.all(off.numpy() == 0.0)   # x is the point's own position, exactly
+    assert out[0][1].sum() > 10 * len(Q)   # the queries do find points
+    for scan in (1, 2, 4):
+        np.testing.assert_array_equal(out[scan][0], out[0][0])
+        np.testing.assert_array_equal(out[scan][1], out[0][1])
 
 
 def test_small_table_collisions():

@@ -53,7 +53,9 @@ def delta_context(mode=None) -> mi.BSDFContext:
 
 def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
                 transmission: bool = False, lambertian: bool = False):
-    """The per-photon term every density estimate shares: ``term(j, mask) -> (f_r Φ_p, ok)``.
+    """The per-photon term every density estimate shares: ``term(j, mask, x) -> (f_r Φ_p, ok)``
+(``x``: the photon's position, as a grid query with ``position=True`` passes it; None reads
+it).
 
     f_r uses the non-delta lobes; photons arriving from the other side of the surface
     than the viewer are skipped (the seed tests dot(ω_p, N) > 0; comparing with the
@@ -86,7 +88,7 @@ def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
         side = dr.sign(mi.Frame3f.cos_theta(si.wi))
         f_lamb = bsdf.eval(ctx, si, mi.Vector3f(0.0, 0.0, side), lamb)
 
-    def term(j, mask):
+    def term(j, mask, x_j=None):
         # The records are decoded here, in the query kernel (tracing/records.py).
         wi = photons.gather_wi(j, mask)
         same = dr.dot(wi, si.n) * view_side > 0
@@ -104,7 +106,8 @@ def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
         # are kept as before (tests/test_stiff.py::test_light_enclosed_in_opaque_box).
         nd = photons.gather_nd(j, mask)
         n_j = unpack_normal(nd)
-        x_j = dr.gather(mi.Point3f, photons.position, j, mask)
+        if x_j is None:
+            x_j = dr.gather(mi.Point3f, photons.position, j, mask)
         ok &= (dr.dot(n_j, n_side) >= 0.5) | (dr.dot(x_j - si.p, n_side) >= 0.0)
         if depth_limit is not None:
             ok &= unpack_depth(nd) <= depth_limit
@@ -137,11 +140,12 @@ def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
     depth_limit = None if max_depth is None else dr.opaque(mi.UInt32, max(int(max_depth), 0))
     term = photon_term(photons, si, bsdf, depth_limit, transmission, lambertian)
 
-    def contribution(j, d2, mask):
-        value, _ = term(j, mask)
+    def contribution(j, d2, mask, x):
+        value, _ = term(j, mask, x)
         return value * kernel_weight(kernel, d2, r2)
 
-    acc, count = grid.range_query(si.p, radius, contribution, mi.Spectrum(0.0), active)
+    acc, count = grid.range_query(si.p, radius, contribution, mi.Spectrum(0.0), active,
+                                  position=True)
     norm = dr.pi * r2 * _KERNEL_AREA[kernel]
     L = dr.select(active & (r2 > 0), acc / dr.maximum(norm, 1e-30), 0.0)
     return mi.Spectrum(L), count

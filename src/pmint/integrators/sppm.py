@@ -54,7 +54,7 @@ from ..estimators import delta_context, photon_term, smooth_context
 from ..params import Params
 from ..partial import Partial, merge_partials  # noqa: F401 (pmint.integrators.sppm.Partial)
 from ..scene_info import check_radius_precision, scene_features
-from ..search.grid import HashGrid
+from ..search.grid import SCAN_HEAVY, HashGrid
 from ..support import check_scene
 from ..tracing import photons as _photons
 from ..tracing.emission import emitter_powers
@@ -323,12 +323,13 @@ def gather_photons(photons, grid: HashGrid | None, vp: VisiblePoints, radius,
     term = photon_term(photons, si, si.bsdf(), limit, transmission, lambertian)
     query = vp.on_surface
 
-    def contribution(j, d2, mask):
-        value, ok = term(j, mask)
+    def contribution(j, d2, mask, x):
+        value, ok = term(j, mask, x)
         return value, dr.select(ok, 1.0, 0.0)
 
     (phi, M), _ = grid.range_query(si.p, radius, contribution,
-                                   (mi.Spectrum(0.0), mi.Float(0.0)), query)
+                                   (mi.Spectrum(0.0), mi.Float(0.0)), query, position=True,
+                                   scan=SCAN_HEAVY)
     return vp.beta * phi, M
 
 

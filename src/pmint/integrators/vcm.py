@@ -67,7 +67,7 @@ import numpy as np
 
 from ..params import Params
 from ..scene_info import check_radius_precision, scene_features, scene_shapes
-from ..search.grid import HashGrid
+from ..search.grid import SCAN_HEAVY, HashGrid
 from ..support import check_scene
 from ..tracing.media import emitter_media, medium_table, sample_channel, scene_media, sensor_medium
 from ..tracing.photons import SAFETY_MAX_DEPTH
@@ -1484,7 +1484,7 @@ class VCM(mi.SamplingIntegrator):
             return dr.select(ok & dr.all(dr.isfinite(value), axis=0), value, 0.0)
 
         acc, _ = grid.range_query(si.p, f["r"], term, mi.Spectrum(0.0), smooth,
-                                  sorted_index=True)
+                                  sorted_index=True, scan=SCAN_HEAVY)
         value = beta * acc * f["norm_vm"]
         return dr.select(smooth & dr.all(dr.isfinite(value), axis=0), value, 0.0)
 

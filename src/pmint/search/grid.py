@@ -34,6 +34,8 @@ Query (one flattened loop)
     accumulator. Each iteration processes the next few points of the range (2 or 4, unrolled:
     the cell step below runs on every SIMD lane every iteration, so it is amortised) and,
     once the range is exhausted, steps to the next cell of the box and loads its slot range.
+    A range query whose callback costs more than looking at a point (``scan``) instead looks
+    at up to a few points per iteration and calls the callback once, on the first inside.
     Nested symbolic loops are avoided on purpose: they gave wrong results in this project's
     experiments (``shared/guide/DRJIT_NOTES.md``), and a flat loop keeps SIMD lanes busier.
     A query may itself run inside a caller's symbolic loop (VCM merging at camera vertices).
@@ -68,7 +70,7 @@ from typing import Callable
 import drjit as dr
 import mitsuba as mi
 
-__all__ = ["HashGrid", "KNN_BINS", "KNN_LIST", "KNN_MAX_PASSES"]
+__all__ = ["HashGrid", "KNN_BINS", "KNN_LIST", "KNN_MAX_PASSES", "SCAN_HEAVY"]
 
 # Teschner et al., "Optimized Spatial Hashing for Collision Detection of Deformable Objects"
 # (2003); the primes of SmallVCM's HashGrid::GetCellIndex.
@@ -83,6 +85,12 @@ _MAX_CELLS_PER_AXIS = 2 ** 31 - 1024
 _UNROLL = 4
 _UNROLL_FN = 2
 _UNROLL_KNN = 4
+#: ``range_query``'s ``scan`` for callbacks that decode a stored photon or light vertex and
+#: evaluate its BSDF term, where most points looked at lie outside the radius: SPPM's gather
+#: (1.2-1.3x faster) and VCM's merging (1-6 % of an iteration). Measured no faster: the
+#: photonmapper's k-NN estimates (r_k holds the k photons), its irradiance precomputation
+#: and cache lookups (cheap callbacks), merging and gathering at medium vertices.
+SCAN_HEAVY = 2
 
 #: Sub-brackets counted per k-NN pass (one register counter each).
 KNN_BINS = 16
@@ -418,13 +426,17 @@ class HashGrid:
         return lo, hi, ok
 
     def _traverse(self, p: mi.Point3f, r: mi.Float, r2: mi.Float, state, step: Callable,
-                  active: mi.Bool, sorted_index: bool, label: str, unroll: int):
-        """Run ``state = step(state, j, d2, mask)`` over the points within ``r2`` of ``p``.
+                  active: mi.Bool, sorted_index: bool, label: str, unroll: int,
+                  scan: int = 0):
+        """Run ``state = step(state, j, d2, mask, x)`` over the points within ``r2`` of ``p``.
 
-        One symbolic loop (module docstring) whose iteration takes ``unroll`` points of the
-        current range before the cell step. ``j`` is the original point index, or the sorted
+        One symbolic loop (module docstring). Each iteration either takes the next
+        ``unroll`` points of the current range, calling ``step`` on each, or (``scan`` > 0)
+        looks at up to ``scan`` points, stopping at the first one inside, and calls ``step``
+        once, on it; then the cell step. ``j`` is the original point index, or the sorted
         position if ``sorted_index``; it is 0 on lanes without a point. ``mask`` marks the
-        lanes whose point is inside.
+        lanes whose point is inside; ``x`` is its position. Either way every point inside is
+        stepped on once, in increasing sorted position, so the two give the same sums.
         """
         lo, hi, ok = self._cell_box(p, r, active)
         h0 = self._hash(lo)
@@ -438,19 +450,36 @@ class HashGrid:
         def cond(cell, j, end, st):
             return (j < end) | more_cells(cell)
 
+        def point(cell, j, end, free):
+            """The point at the cursor: (there is one, it is inside, d2, x)."""
+            has_pt = (j < end) & free
+            x = dr.gather(mi.Point3f, self.points, j, has_pt)
+            cj = self._cell_of(x)
+            own = (cj.x == cell.x) & (cj.y == cell.y) & (cj.z == cell.z)
+            d2 = dr.squared_norm(x - p)
+            return has_pt, has_pt & own & (d2 <= r2), d2, x
+
+        def index(j, mask):
+            # The original index is read only for points inside (masked gather).
+            return j if (sorted_index or not self._indexed) else \
+                dr.gather(mi.UInt32, self.order, j, mask)
+
         def body(cell, j, end, st):
             # ---------------------- Points at the cursor ----------------------
-            for _ in range(unroll):
-                has_pt = j < end
-                x = dr.gather(mi.Point3f, self.points, j, has_pt)
-                cj = self._cell_of(x)
-                own = (cj.x == cell.x) & (cj.y == cell.y) & (cj.z == cell.z)
-                d2 = dr.squared_norm(x - p)
-                mask = has_pt & own & (d2 <= r2)
-                # The original index is read only for points inside (masked gather).
-                idx = j if (sorted_index or not self._indexed) else \
-                    dr.gather(mi.UInt32, self.order, j, mask)
-                st = step(st, dr.select(has_pt, idx, 0), d2, mask)
+            if scan:
+                found, sel = mi.Bool(False), mi.UInt32(0)
+                d2_sel, x_sel = mi.Float(0.0), mi.Point3f(0.0)
+                for _ in range(scan):
+                    has_pt, inside, d2, x = point(cell, j, end, ~found)
+                    sel = dr.select(inside, j, sel)
+                    d2_sel = dr.select(inside, d2, d2_sel)
+                    x_sel = dr.select(inside, x, x_sel)
+                    found |= inside
+                    j = dr.select(has_pt, j + 1, j)
+                st = step(st, dr.select(found, index(sel, found), 0), d2_sel, found, x_sel)
+            for _ in range(0 if scan else unroll):
+                has_pt, mask, d2, x = point(cell, j, end, True)
+                st = step(st, dr.select(has_pt, index(j, mask), 0), d2, mask, x)
                 j = dr.select(has_pt, j + 1, j)
 
             # ---------------------- Range exhausted: next cell of the box ----------------------
@@ -476,7 +505,7 @@ class HashGrid:
     # ------------------------------------------------------------------ queries
 
     def range_query(self, p: mi.Point3f, radius, fn: Callable, init, active=None,
-                    sorted_index: bool = False):
+                    sorted_index: bool = False, position: bool = False, scan: int = 0):
         """Accumulate ``fn`` over every stored point within ``radius`` of each query point.
 
         For each query lane, visits every stored point ``j`` with
@@ -494,12 +523,21 @@ class HashGrid:
                 ``d2`` (``mi.Float``) the squared distance, ``mask`` (``mi.Bool``) the lanes
                 whose point is inside the radius. Called inside the loop body (it may gather
                 point data, evaluate a BSDF), traced twice per iteration (the loop is
-                unrolled); must return the PyTree structure of ``init``. Values on lanes
-                where ``mask`` is False are ignored.
+                unrolled; once with ``scan``); must return the PyTree structure of ``init``.
+                Values on lanes where ``mask`` is False are ignored.
             init: initial accumulator: a Dr.Jit array or a tuple/list/dict/NamedTuple of them.
             active: optional ``mi.Bool``; inactive query lanes return ``init`` and count 0.
             sorted_index: pass ``fn`` the sorted position ``i`` instead (point ``order[i]``),
                 to read data prepared once with :meth:`permute` (faster: coherent memory).
+            position: call ``fn(j, d2, mask, x)`` with the point's position ``x``
+                (``mi.Point3f``), which the query has read already.
+            scan: 0 calls ``fn`` on each of the 2 points an iteration takes. ``k > 0``: an
+                iteration looks at up to ``k`` points, stops at the first one inside and
+                calls ``fn`` once, on it, so ``fn`` runs about once per point inside rather
+                than once per point looked at (most lie outside: 4 in 5 in SPPM's gather).
+                For an ``fn`` that costs more than looking at a point (a photon's decoding
+                and BSDF: SPPM's gather with 2 measured 1.2-1.3x faster than 0; 3 and 4 were
+                slower than 2); the sums are the same, bit for bit.
 
         Returns:
             ``(acc, count)``: the accumulated PyTree and the ``mi.UInt32`` number of points
@@ -514,13 +552,14 @@ class HashGrid:
                     dr.zeros(mi.UInt32, n_q))
         act = self._query_mask(p, r, active)
 
-        def step(st, j, d2, mask):
+        def step(st, j, d2, mask, x):
             acc, cnt = st
-            acc = _masked_add(acc, fn(j, d2, mask), mask)
-            return acc, dr.select(mask, cnt + 1, cnt)
+            value = fn(j, d2, mask, x) if position else fn(j, d2, mask)
+            return _masked_add(acc, value, mask), dr.select(mask, cnt + 1, cnt)
 
         return self._traverse(p, r, r * r, (init, dr.zeros(mi.UInt32, n_q)), step, act,
-                              sorted_index, "pmint.HashGrid.range_query", _UNROLL_FN)
+                              sorted_index, "pmint.HashGrid.range_query", _UNROLL_FN,
+                              scan=int(scan))
 
     def count(self, p: mi.Point3f, radius, active=None) -> mi.UInt32:
         """Number of stored points within ``radius`` of each query (as ``range_query``)."""
@@ -531,7 +570,7 @@ class HashGrid:
             return dr.zeros(mi.UInt32, n_q)
         act = self._query_mask(p, r, active)
         return self._traverse(p, r, r * r, dr.zeros(mi.UInt32, n_q),
-                              lambda c, j, d2, mask: dr.select(mask, c + 1, c), act, True,
+                              lambda c, j, d2, mask, x: dr.select(mask, c + 1, c), act, True,
                               "pmint.HashGrid.count", _UNROLL)
 
     def knn(self, p: mi.Point3f, k: int, r_max, active=None) -> tuple[mi.Float, mi.UInt32]:
@@ -655,7 +694,7 @@ class HashGrid:
         tracking their number and maximum. Returns ``(state, total, mx)``."""
         n = dr.width(p)
 
-        def step(st, j, d2, mask):
+        def step(st, j, d2, mask, x):
             inner, total, mx = st
             m = mask & (d2 > lo)
             return (update(inner, d2, m), dr.select(m, total + 1, total),
