@@ -1,6 +1,7 @@
 """photonmapper against analytic answers and Mitsuba references (issue: photonmapper)."""
 import math
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -253,3 +254,49 @@ def test_passes_of_any_sample_count_with_a_sampler_that_rounds_counts(sampler):
     assert dr.width(ray.o) == 7 * 15
     pix = np.floor(np.array(pos)).astype(int)          # (2, n): the pixel of each ray
     assert (pix[1] * 5 + pix[0] == np.repeat(np.arange(15), 7)).all()
+
+
+def test_irradiance_cache_lookups_match_brute_force():
+    """Final-gather lookups (estimators.cached_radiance: sorted into grid order, answered,
+    scattered back) against numpy over the same cache points: ρ/π times the mean E of the
+    points within the lookup radius whose normal is within cos > 0.7 of the viewer's side."""
+    from pmint.estimators import cached_radiance
+    scene = load_scene("cornell-box", res=8)
+    pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000, "caustic_photons": 0})
+    cache = pm.build_maps(scene, 3)["irradiance_cache"]
+    m = dr.width(cache.position)
+    P = np.stack([c.numpy() for c in (cache.position.x, cache.position.y, cache.position.z)], 1)
+    nrm = cache.normal
+    N = np.stack([c.numpy() for c in (nrm.x, nrm.y, nrm.z)], 1)
+    E = cache.irradiance(dr.arange(mi.UInt32, m))
+    E = np.stack([E[c].numpy() for c in range(3)], 1)
+    # Gather-ray hits: cosine rays from cache points, in the order they were drawn.
+    rng = np.random.default_rng(4)
+    n = 1500
+    pick = rng.integers(0, m, n)
+    o = mi.Point3f(*(mi.Float(P[pick, c] + 1e-3 * N[pick, c]) for c in range(3)))
+    u = mi.Point2f(mi.Float(rng.random(n).astype(np.float32)), mi.Float(rng.random(n).astype(np.float32)))
+    d = mi.Frame3f(mi.Normal3f(*(mi.Float(N[pick, c]) for c in range(3)))).to_world(
+        mi.warp.square_to_cosine_hemisphere(u))
+    si = scene.ray_intersect(mi.Ray3f(o, d))
+    valid = si.is_valid()
+    L, found = cached_radiance(cache, si, si.bsdf(), valid)
+    albedo = si.bsdf().eval_diffuse_reflectance(si, valid)
+    n_view = dr.mulsign(si.n, dr.dot(si.n, si.to_world(si.wi)))
+    q = np.stack([c.numpy() for c in (si.p.x, si.p.y, si.p.z)], 1).astype(np.float64)
+    nv = np.stack([c.numpy() for c in (n_view.x, n_view.y, n_view.z)], 1)
+    A = np.stack([albedo[c].numpy() for c in range(3)], 1)
+    L = np.stack([L[c].numpy() for c in range(3)], 1)
+    found, valid = found.numpy(), valid.numpy()
+    d2 = ((q[:, None, :] - P[None].astype(np.float64)) ** 2).sum(-1)
+    r2 = np.float64(np.float32(cache.radius)) ** 2
+    cos = nv @ N.T
+    take = (d2 <= r2) & (cos > 0.7)
+    # Leave out queries with a point at the edge of either test (float32 rounding decides).
+    edge = ((np.abs(d2 / r2 - 1) < 1e-4) | (np.abs(cos - 0.7) < 1e-4)).any(1)
+    ok = valid & ~edge
+    cnt = take.sum(1)
+    np.testing.assert_array_equal(found[ok], cnt[ok] > 0)
+    ref = A * (take @ E) / np.maximum(cnt, 1)[:, None] / math.pi
+    assert (ok & (cnt > 0)).sum() > 0.8 * n    # the lookups do find cache points
+    np.testing.assert_allclose(L[ok], ref[ok], rtol=2e-5, atol=1e-7)

@@ -15,12 +15,14 @@ optional kernel weights photons by distance to reduce blur at edges:
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
 
-from .tracing.records import oct_decode, oct_encode, unpack_depth, unpack_normal
+from .tracing.records import (decode_flux, encode_flux, oct_decode, oct_encode, position_key,
+                              unpack_depth, unpack_normal)
 from .tracing.transport import diffuse_only, has_smooth_transmission
 
 KERNELS = ("box", "cone", "epanechnikov")
@@ -209,7 +211,8 @@ def knn_radius(grid, p, k: int, r_max: float, active=True, r_guess: float | None
 class IrradianceCache:
     position: object   # mi.Point3f of the chosen photons, in grid order
     normal_code: object  # mi.UInt32, octahedral normal turned to the side light arrived from
-    irradiance: object # mi.Spectrum E at each point
+    irradiance_code: object  # E at each point: RGB shared-exponent codes (mono: float32)
+    scale: object      # opaque mi.Float: the codes' scale (tracing/records.encode_flux)
     grid: object       # HashGrid over the points (index-free: the arrays are in its order)
     radius: float      # lookup radius (about `points_per_lookup` points at mean density)
 
@@ -217,9 +220,17 @@ class IrradianceCache:
     def normal(self) -> mi.Normal3f:
         return oct_decode(self.normal_code, CACHE_NORMAL_BITS)
 
+    def irradiance(self, j, active=True) -> mi.Spectrum:
+        """E at cache points ``j`` (decoded)."""
+        code = dr.gather(type(self.irradiance_code), self.irradiance_code, j, active)
+        return decode_flux(code, self.scale)
+
 
 #: Bits per octahedral coordinate of a cache point's normal (one 4-byte gather per point in
 #: a lookup instead of three; 2^-15 steps, far finer than the lookup's cos > 0.7 test).
+#: The irradiance is stored like a photon's flux (4 bytes in RGB, rounded stochastically:
+#: unbiased, within 2^-8 of the largest channel): a lookup's query kernel measured 1.2x
+#: faster than with three float gathers per point.
 CACHE_NORMAL_BITS = 16
 
 
@@ -276,10 +287,16 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     # The cache in grid order, its grid index-free: a lookup reads a cell's points, normals
     # and irradiance from neighbouring memory, and the grid keeps no order (4 B per point less).
     grid = HashGrid(p, radius, index=False)
-    code, E = grid.permute((oct_encode(n_o, CACHE_NORMAL_BITS), E))
-    dr.eval(code, E)
+    # A power of two above the largest channel (encode_flux holds channels below 511/512 of it).
+    E = dr.select(dr.isfinite(E), E, 0.0)   # (a code holds finite values only)
+    e_max = float(dr.max(dr.max(E, axis=0))[0]) if dr.size_v(mi.Spectrum) > 1 else 1.0
+    scale = 2.0 ** (math.ceil(math.log2(e_max)) + 1) if e_max > 0 and math.isfinite(e_max) else 1.0
+    scale = dr.opaque(mi.Float, scale)   # a literal would compile a lookup kernel per scale
+    e_code = encode_flux(E, scale, position_key(p))
+    code, e_code = grid.permute((oct_encode(n_o, CACHE_NORMAL_BITS), e_code))
+    dr.eval(code, e_code)
     grid.release_order()
-    return IrradianceCache(grid.points, code, E, grid, radius)
+    return IrradianceCache(grid.points, code, e_code, scale, grid, radius)
 
 
 def cache_lookup(cache: IrradianceCache, p, n_view, active=True):
@@ -289,7 +306,7 @@ def cache_lookup(cache: IrradianceCache, p, n_view, active=True):
     def average(j, d2, mask):
         nj = oct_decode(dr.gather(mi.UInt32, cache.normal_code, j, mask), CACHE_NORMAL_BITS)
         ok = mask & (dr.dot(nj, n_view) > 0.7)
-        return (dr.select(ok, dr.gather(mi.Spectrum, cache.irradiance, j, ok), 0.0),
+        return (dr.select(ok, cache.irradiance(j, ok), 0.0),
                 dr.select(ok, 1.0, 0.0))
 
     (E, w), _ = cache.grid.range_query(p, cache.radius, average,
@@ -316,7 +333,9 @@ def cached_radiance(cache: IrradianceCache, si, bsdf, active=True):
     dr.eval(p, n_view, act, albedo)
     perm = cache.grid.coherent_order(p)
     g = lambda x: dr.gather(type(x), x, perm)  # noqa: E731
-    E_s, w_s = cache_lookup(cache, g(p), g(n_view), g(act))
+    p_s, n_s, act_s = g(p), g(n_view), g(act)
+    dr.eval(p_s, n_s, act_s)   # read by every iteration of the query: stored, not re-gathered
+    E_s, w_s = cache_lookup(cache, p_s, n_s, act_s)
     E, w = dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
     dr.scatter(E, E_s, perm)
     dr.scatter(w, w_s, perm)
