@@ -98,3 +98,32 @@ def test_pick_stops_at_both_lobe_vertices_half_the_time_with_weight_two():
     stopped = got > 0
     np.testing.assert_allclose(got_w[stopped], 2.0 * beta[stopped], rtol=1e-6)
     assert abs(got_w.sum() / beta.sum() - 1.0) < 5 * np.sqrt(1.0 / n)
+
+
+@pytest.mark.parametrize("hide", [False, True])
+def test_emission_loop_matches_the_walk(hide):
+    """delta_chain_emission (the photonmapper's emission-only rays as one symbolic loop)
+    against walk_delta_chain with emission added at every vertex: the same random numbers in
+    the same order, so the same emission per lane up to float rounding, through chains of
+    glass and mirrors, with and without the directly seen emitter."""
+    from pmint.tracing.chains import delta_chain_emission
+    scene = load_scene("cornell-box-spheres", res=64)
+    film = Film(scene.sensors()[0])
+    seed = 5
+    spp = 8
+    _, ray, beta, _ = film.camera_rays(seed, 0, spp)
+    n = film.n_pixels * spp
+    walked = dr.zeros(mi.Spectrum, n)
+
+    def on_hit(depth, si, b, lanes, active):
+        if depth > 0 or not hide:
+            add_at(walked, b * si.emitter(scene).eval(si), lanes)
+
+    walk_delta_chain(scene, ray, beta, dr.arange(mi.UInt32, n), RNG(n, seed), 8, on_hit=on_hit)
+    looped = delta_chain_emission(scene, ray, beta, RNG(n, seed), 8, hide)
+    a, b = np.array(walked), np.array(looped)
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+    # The light is seen (directly: ~0.6 % of the lanes) and through the spheres (its small
+    # images: one lane of these 32 K).
+    seen = (a.max(0) > 0).sum()
+    assert seen >= (1 if hide else 100), seen

@@ -300,3 +300,27 @@ def test_irradiance_cache_lookups_match_brute_force():
     ref = A * (take @ E) / np.maximum(cnt, 1)[:, None] / math.pi
     assert (ok & (cnt > 0)).sum() > 0.8 * n    # the lookups do find cache points
     np.testing.assert_allclose(L[ok], ref[ok], rtol=2e-5, atol=1e-7)
+
+
+def test_second_render_compiles_no_kernel():
+    """A second render (another seed: other photon counts, cache sizes, irradiance scale and
+    walk lengths; other spp: other batch widths) reuses every kernel of the first, on a scene
+    with glass, mirrors and final gathering through them: no count, size or scale is baked
+    into a kernel. Compared by IR hash (Dr.Jit's cache_hit is also true for kernels an
+    earlier process left in its disk cache)."""
+    import gc
+    gc.collect()
+    scene = load_scene("cornell-box-spheres", res=8)
+    props = {"type": "photonmapper", "global_photons": 6_000, "caustic_photons": 6_000}
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        mi.render(scene, integrator=mi.load_dict(props), spp=3, seed=0)
+        first = {k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT}
+        mi.render(scene, integrator=mi.load_dict(props), spp=5, seed=1)
+        new = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT
+               and k["size"] > 1 and k["hash"] not in first]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert first
+    assert not new, [(k["size"], k["operation_count"]) for k in new]

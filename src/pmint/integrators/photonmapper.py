@@ -27,7 +27,7 @@ from ..search.grid import HashGrid
 from ..support import check_scene
 from ..tracing.media import (after_surface, march, sample_channel, sample_emitter_medium,
                              scene_media, sensor_medium, SceneMedia, walk_to_event)
-from ..tracing.chains import delta_flags, walk_delta_chain
+from ..tracing.chains import delta_chain_emission, delta_flags, walk_delta_chain
 from ..tracing.photons import trace_photons
 from ..tracing.rays import sample_emitter_visible, spawn_ray
 from ..tracing.transport import (has_null, has_smooth_transmission,
@@ -388,9 +388,16 @@ class PhotonMapper(mi.SamplingIntegrator):
         through delta lobes, weighted 1/emission_samples (see the parameter)."""
         _, ray, beta, pos = film.camera_rays(seed, index, count)
         n = dr.width(pos)
-        E = accumulator(mi.Spectrum, n)
         rng = RNG(n, seed_hash(seed, index, 0x5B))
         w = dr.opaque(mi.Float, 1.0 / self.emission_samples)
+        if not self._media and not self._lobes.null:
+            # One symbolic loop: 2x faster than the wavefront walk below, whose first kernel
+            # stores every lane's state for the compaction (bench_photonmapper's scene).
+            E = delta_chain_emission(scene, ray, beta, rng, self.camera_walk_depth(),
+                                     self.hide_emitters) * w
+            dr.eval(E)
+            return E, pos
+        E = accumulator(mi.Spectrum, n)
 
         def emitted(depth, si, beta, lanes, active):
             if depth > 0 or not self.hide_emitters:

@@ -39,7 +39,7 @@ import drjit as dr
 import mitsuba as mi
 
 from ..estimators import delta_context
-from ..integrators.common import compact
+from ..integrators.common import compact, while_active
 from .media import after_surface, sample_channel
 from .rays import spawn_ray
 from .transport import has_delta_scatter, intersect, sample_lobes
@@ -147,3 +147,40 @@ def walk_delta_chain(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, max_depth
         if media:
             medium, channel = g(medium), g(channel)
         dr.eval(ray, beta, lanes, rng.pcg.state, rng.pcg.inc)
+
+
+def delta_chain_emission(scene: mi.Scene, ray: mi.Ray3f, beta, rng, max_depth: int,
+                         hide_emitters: bool):
+    """Per lane: the emission ``ray`` sees directly or through delta lobes (E S* L paths)
+    for walk depths 0 … ``max_depth``, β times the emitter's radiance at each vertex
+    (walk depth 0 left out if ``hide_emitters``), as ONE symbolic loop like Mitsuba's
+    ``path``: :func:`walk_delta_chain`'s walk with ``on_hit`` adding the emission and no
+    ``on_smooth``, in scenes without null components or media (the walk calls no medium
+    code there, and its intersection needs no host round trips). The random numbers are
+    the walk's, in the same order (a lobe sample's three per delta vertex), so the
+    result is the same up to the order of float additions.
+    """
+    n = max(dr.width(ray.o), dr.width(ray.d), dr.width(beta))
+    ctx = delta_context()
+    walk_max = dr.opaque(mi.UInt32, max_depth)
+    hide = dr.opaque(mi.Bool, hide_emitters)
+
+    def body(depth, active, ray, beta, emitted, pcg):
+        si = scene.ray_intersect(ray, active)
+        seen = active & ((depth > 0) | ~hide)
+        emitted[seen] += beta * si.emitter(scene).eval(si, seen)
+        bsdf = si.bsdf(ray)
+        _, delta = delta_flags(bsdf.flags(), active & si.is_valid(), False, None)
+        delta &= depth < walk_max
+        bs, w = bsdf.sample(ctx, si, pcg.next_float32(delta),
+                            mi.Point2f(pcg.next_float32(delta), pcg.next_float32(delta)), delta)
+        beta = dr.select(delta, beta * w, beta)
+        alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
+        ray = dr.select(alive, spawn_ray(si, si.to_world(bs.wo)), ray)
+        return depth + 1, alive, ray, beta, emitted, pcg
+
+    state = (dr.zeros(mi.UInt32, n), dr.full(mi.Bool, True, n), mi.Ray3f(ray),
+             mi.Spectrum(beta), dr.zeros(mi.Spectrum, n), rng.pcg)
+    out = while_active(state, body, ("depth", "active", "ray", "beta", "emitted", "pcg"),
+                       "pmint.delta_chain_emission")
+    return out[4]
