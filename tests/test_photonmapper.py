@@ -324,3 +324,57 @@ def test_second_render_compiles_no_kernel():
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     assert first
     assert not new, [(k["size"], k["operation_count"]) for k in new]
+
+
+def _plastic_floor_room():
+    """A smooth plastic floor (diffuse and delta lobes: Jensen's split shades it and follows
+    its specular lobe) in front of a diffuse wall and under an area light, a glass sphere on it."""
+    T = mi.ScalarTransform4f
+    diffuse = lambda v: {"type": "diffuse", "reflectance": {"type": "rgb", "value": v}}
+    return mi.load_dict({
+        "type": "scene",
+        "floor": {"type": "rectangle", "to_world": T().rotate([1, 0, 0], -90).scale(2.0),
+                  "bsdf": {"type": "plastic", "diffuse_reflectance": {"type": "rgb",
+                                                                      "value": [0.5, 0.3, 0.2]}}},
+        "wall": {"type": "rectangle", "to_world": T().translate([0, 1, -2]).scale(2.0),
+                 "bsdf": diffuse([0.2, 0.6, 0.3])},
+        "ball": {"type": "sphere", "center": [0.5, 0.4, 0.3], "radius": 0.4,
+                 "bsdf": {"type": "dielectric"}},
+        "light": {"type": "rectangle", "to_world": T().translate([0, 2.5, 0]).rotate(
+                      [1, 0, 0], 90).scale(0.6),
+                  "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 8.0}}},
+        "sensor": {"type": "perspective", "fov": 50,
+                   "to_world": T().look_at(origin=[0, 1.2, 4], target=[0, 0.3, 0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 16, "height": 16,
+                            "rfilter": {"type": "box"}}},
+    })
+
+
+@pytest.mark.parametrize("name", ["plastic-floor", "cornell-box-spheres"])
+def test_camera_stages_match_the_wavefront_walk(name):
+    """The camera pass as symbolic loops (camera_stages: to the first non-delta vertex, a
+    shading batch, and on through the delta lobes of vertices that have both: the smooth
+    plastic floor, in a second stage) estimates what the wavefront walk does: per-pixel means of
+    the two over the same photon maps agree within their standard errors (the shading draws
+    other random numbers)."""
+    from pmint.integrators.common import Film
+    scene = _plastic_floor_room() if name == "plastic-floor" else load_scene(name, res=16)
+    pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000,
+                       "caustic_photons": 20_000})
+    maps = pm.build_maps(scene, 1)
+    film = Film(scene.sensors()[0])
+    count = 1024
+    out = {}
+    for loops in (True, False):
+        pm._camera_loops = loops
+        L, _ = pm.camera_pass(scene, film, maps, 7, 0, count)
+        L = np.array(L).reshape(3, film.n_pixels, count)
+        out[loops] = (L.mean(-1), L.var(-1, ddof=1) / count)
+    (m1, v1), (m2, v2) = out[True], out[False]
+    lit = (v1 + v2) > 0
+    z = (m1 - m2)[lit] / np.sqrt(v1 + v2)[lit]
+    assert lit.sum() > 0.5 * lit.size
+    assert np.abs(z).max() < 5.0, np.abs(z).max()
+    # and the image means, within 3 standard errors
+    zs = (m1 - m2).sum(axis=1) / np.sqrt((v1 + v2).sum(axis=1))
+    assert np.abs(zs).max() < 3.0, zs

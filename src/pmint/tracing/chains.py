@@ -149,38 +149,61 @@ def walk_delta_chain(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, max_depth
         dr.eval(ray, beta, lanes, rng.pcg.state, rng.pcg.inc)
 
 
-def delta_chain_emission(scene: mi.Scene, ray: mi.Ray3f, beta, rng, max_depth: int,
-                         hide_emitters: bool):
-    """Per lane: the emission ``ray`` sees directly or through delta lobes (E S* L paths)
-    for walk depths 0 … ``max_depth``, β times the emitter's radiance at each vertex
-    (walk depth 0 left out if ``hide_emitters``), as ONE symbolic loop like Mitsuba's
-    ``path``: :func:`walk_delta_chain`'s walk with ``on_hit`` adding the emission and no
-    ``on_smooth``, in scenes without null components or media (the walk calls no medium
-    code there, and its intersection needs no host round trips). The random numbers are
-    the walk's, in the same order (a lobe sample's three per delta vertex), so the
-    result is the same up to the order of float additions.
+
+def delta_chain_loop(scene: mi.Scene, ray: mi.Ray3f, beta, pcg, depth, max_depth: int,
+                     hide_emitters: bool, stop_at_smooth: bool):
+    """:func:`walk_delta_chain`'s walk as ONE symbolic loop, like Mitsuba's ``path``, in
+    scenes without null components or media (there the walk calls no medium code, and its
+    intersections need no host round trips). Each lane starts at walk depth ``depth`` (int
+    or per lane) and goes on to ``max_depth``, adding the emission of every vertex it
+    reaches times β (walk depth 0 left out if ``hide_emitters``) and following delta lobes.
+    ``stop_at_smooth``: a lane stops at the first vertex with a non-delta lobe (to be
+    shaded: ``found``), keeping the ray that reached it, so one ``ray_intersect`` of that ray
+    gives the vertex again; else it follows the delta lobes of such vertices too (what the
+    photonmapper's emission-only rays see).
+
+    Random numbers: ``pcg.next_float32`` three per delta lobe sampled, in the walk's order
+    (``pcg`` is advanced in place, as Dr.Jit loops update their state).
+    Returns ``(emitted, found, ray, beta, depth)``: ``depth`` the walk depth of the found
+    vertex.
     """
     n = max(dr.width(ray.o), dr.width(ray.d), dr.width(beta))
     ctx = delta_context()
     walk_max = dr.opaque(mi.UInt32, max_depth)
     hide = dr.opaque(mi.Bool, hide_emitters)
+    if isinstance(depth, int):
+        depth = dr.opaque(mi.UInt32, depth, n)
 
-    def body(depth, active, ray, beta, emitted, pcg):
+    def body(depth, active, ray, beta, emitted, found, pcg):
         si = scene.ray_intersect(ray, active)
         seen = active & ((depth > 0) | ~hide)
         emitted[seen] += beta * si.emitter(scene).eval(si, seen)
         bsdf = si.bsdf(ray)
-        _, delta = delta_flags(bsdf.flags(), active & si.is_valid(), False, None)
+        smooth, delta = delta_flags(bsdf.flags(), active & si.is_valid(), False, None)
+        if stop_at_smooth:
+            found |= smooth
+            delta &= ~smooth
         delta &= depth < walk_max
         bs, w = bsdf.sample(ctx, si, pcg.next_float32(delta),
                             mi.Point2f(pcg.next_float32(delta), pcg.next_float32(delta)), delta)
         beta = dr.select(delta, beta * w, beta)
         alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
         ray = dr.select(alive, spawn_ray(si, si.to_world(bs.wo)), ray)
-        return depth + 1, alive, ray, beta, emitted, pcg
+        return dr.select(alive, depth + 1, depth), alive, ray, beta, emitted, found, pcg
 
-    state = (dr.zeros(mi.UInt32, n), dr.full(mi.Bool, True, n), mi.Ray3f(ray),
-             mi.Spectrum(beta), dr.zeros(mi.Spectrum, n), rng.pcg)
-    out = while_active(state, body, ("depth", "active", "ray", "beta", "emitted", "pcg"),
-                       "pmint.delta_chain_emission")
-    return out[4]
+    state = (mi.UInt32(depth), dr.full(mi.Bool, True, n), mi.Ray3f(ray), mi.Spectrum(beta),
+             dr.zeros(mi.Spectrum, n), dr.zeros(mi.Bool, n), pcg)
+    depth, _, ray, beta, emitted, found, _ = while_active(
+        state, body, ("depth", "active", "ray", "beta", "emitted", "found", "pcg"),
+        "pmint.delta_chain_loop")
+    return emitted, found, ray, beta, depth
+
+
+def delta_chain_emission(scene: mi.Scene, ray: mi.Ray3f, beta, rng, max_depth: int,
+                         hide_emitters: bool):
+    """Per lane: the emission ``ray`` sees directly or through delta lobes (E S* L paths)
+    for walk depths 0 … ``max_depth`` (:func:`delta_chain_loop`): what
+    :func:`walk_delta_chain` adds with an ``on_hit`` that sums the emission and no
+    ``on_smooth``, with the same random numbers in the same order (the same result up to
+    the order of float additions)."""
+    return delta_chain_loop(scene, ray, beta, rng.pcg, 0, max_depth, hide_emitters, False)[0]
