@@ -11,8 +11,9 @@ only in what a vertex with a non-delta lobe does:
   with both lobes becomes the visible point or is passed through its delta lobe, with
   probability 1/2 each and weight 2 (``pick=True``); a purely smooth vertex always stops.
 
-The photonmapper's wavefront is compacted at every bounce (``dr.compress``), so the few
-lanes that go on through glass and mirrors cost only themselves in its heavy shading;
+The photonmapper's wavefront (final-gather chains; camera passes in scenes with media or
+null components, or with a max_depth) is compacted at every bounce (``dr.compress``), so the
+few lanes that go on through glass and mirrors cost only themselves in its heavy shading;
 ``lanes`` says which caller lane each compacted one is. sppm's stays whole, with a mask
 (``compact_lanes`` False): it only stores a few values per vertex. Callers see the walk
 through callbacks:
@@ -32,6 +33,15 @@ Walk depth d reaches its vertex with d + 1 segments from the camera (or from ``r
 Without media and null components the kernels are those of plain ``ray_intersect`` walks.
 The random numbers each lane draws (in order: the segment's, the pick's, the lobe sample's)
 do not depend on how the wavefront is compacted: ``RNG.take`` moves each lane's stream.
+
+Scenes without media and null components need no host round trip inside a walk, and there
+:func:`delta_chain_loop` walks as ONE symbolic loop, like Mitsuba's ``path``, adding the
+emission on the way: to the first vertex with a non-delta lobe (the photonmapper's camera
+pass then shades those in one batch and walks on from the ones with a delta lobe too:
+``PhotonMapper.camera_stages``), or through every delta lobe (its emission-only rays,
+:func:`delta_chain_emission`). sppm's camera pass has a loop of its own with its pick
+(``sppm._visible_points_loop``). The wavefront walk's first bounce writes every lane's state
+for the compaction; the loop keeps it in registers: the emission-only rays ran 2x faster.
 """
 from __future__ import annotations
 
