@@ -498,6 +498,9 @@ def test_bad_input_raises():
             grid.knn(q, 1, r)
     with pytest.raises(ValueError, match="radius"):
         grid.count(point3f(np.zeros((3, 3))), mi.Float([0.1, 0.2]))
+    for scan in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="`scan`"):
+            grid.range_query(q, 0.1, lambda j, d2, m: mi.Float(1.0), mi.Float(0.0), scan=scan)
 
 
 def test_mono_variant():

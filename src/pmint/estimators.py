@@ -55,9 +55,9 @@ def delta_context(mode=None) -> mi.BSDFContext:
 
 def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
                 transmission: bool = False, lambertian: bool = False):
-    """The per-photon term every density estimate shares: ``term(j, mask, x) -> (f_r Φ_p, ok)``
-(``x``: the photon's position, as a grid query with ``position=True`` passes it; None reads
-it).
+    """The per-photon term every density estimate shares: ``term(j, mask, x=None) -> (f_r Φ_p,
+    ok)``; ``x`` is the photon's position where the grid query passes it (``position=True``),
+    None reads it.
 
     f_r uses the non-delta lobes; photons arriving from the other side of the surface
     than the viewer are skipped (the seed tests dot(ω_p, N) > 0; comparing with the

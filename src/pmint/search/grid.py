@@ -543,6 +543,8 @@ class HashGrid:
             ``(acc, count)``: the accumulated PyTree and the ``mi.UInt32`` number of points
             inside the radius. Evaluates nothing, so it may run inside a symbolic loop.
         """
+        if isinstance(scan, bool) or not isinstance(scan, int) or scan < 0:
+            raise ValueError(f"range_query(): `scan` must be an int >= 0, got {scan!r}")
         p = mi.Point3f(dr.detach(p))
         n_q = dr.width(p)
         r = self._radius_array(radius, n_q, "radius")
@@ -559,7 +561,7 @@ class HashGrid:
 
         return self._traverse(p, r, r * r, (init, dr.zeros(mi.UInt32, n_q)), step, act,
                               sorted_index, "pmint.HashGrid.range_query", _UNROLL_FN,
-                              scan=int(scan))
+                              scan=scan)
 
     def count(self, p: mi.Point3f, radius, active=None) -> mi.UInt32:
         """Number of stored points within ``radius`` of each query (as ``range_query``)."""

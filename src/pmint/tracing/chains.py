@@ -159,7 +159,6 @@ def walk_delta_chain(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, max_depth
         dr.eval(ray, beta, lanes, rng.pcg.state, rng.pcg.inc)
 
 
-
 def delta_chain_loop(scene: mi.Scene, ray: mi.Ray3f, beta, pcg, depth, max_depth: int,
                      hide_emitters: bool, stop_at_smooth: bool):
     """:func:`walk_delta_chain`'s walk as ONE symbolic loop, like Mitsuba's ``path``, in
