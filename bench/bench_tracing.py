@@ -1,9 +1,10 @@
 """Photon tracing speed against Mitsuba's own ray casting, in the same process.
 
 Prints photon paths/s and rays/s of pmint's tracer, the rate of
-``scene.ray_intersect`` (full SurfaceInteraction) and of
-``ray_intersect_preliminary`` on as many random rays, and the ratios. Target
-(developers' brief): photon tracing at >= 80 % of Mitsuba's ray_intersect rate.
+``scene.ray_intersect`` (its ``.p`` evaluated: Dr.Jit leaves out the fields nothing reads; the
+target's baseline), of the same with every field stored, of a bare bounce (intersection, BSDF
+sample, next ray), and of ``ray_intersect_preliminary`` on as many random rays, and the
+ratios. Target (developers' brief): photon tracing at >= 80 % of Mitsuba's ray_intersect rate.
 
     .venv/bin/python bench/bench_tracing.py [--photons 2000000] [--scene cornell-box] [--history]
 """
@@ -63,12 +64,30 @@ def main():
     scene.ray_intersect(random_rays(scene, 1000))
     t_full, _ = clock(lambda: scene.ray_intersect(ray).p)
     t_pre, _ = clock(lambda: scene.ray_intersect_preliminary(ray).t)
+    # Every field of the SurfaceInteraction stored (above, Dr.Jit drops the fields that .p
+    # does not need: the target's baseline), and the least a photon bounce does: intersect,
+    # sample the BSDF there, spawn the next ray.
+    t_all, _ = clock(lambda: scene.ray_intersect(ray))
+    ctx = mi.BSDFContext(mi.TransportMode.Importance)
+
+    def bounce():
+        si = scene.ray_intersect(ray)
+        u = mi.PCG32(dr.width(ray.o))
+        bs, w = si.bsdf().sample(ctx, si, u.next_float32(),
+                                 mi.Point2f(u.next_float32(), u.next_float32()), si.is_valid())
+        return si.p, si.spawn_ray(si.to_world(bs.wo)), w
+    t_bounce, _ = clock(bounce)
     print(f"scene {a.scene}, variant {a.variant}, {dr.thread_count()} threads")
     print(f"photon tracing : {a.photons / t_trace / 1e6:6.2f} M paths/s, {n_rays / t_trace / 1e6:6.2f} M rays/s "
           f"({n_rays / a.photons:.2f} rays/path, {len(pm) / a.photons:.2f} records/path)")
-    print(f"ray_intersect  : {n_rays / t_full / 1e6:6.2f} M rays/s (full SurfaceInteraction)")
+    print(f"ray_intersect  : {n_rays / t_full / 1e6:6.2f} M rays/s (SurfaceInteraction, its .p evaluated)")
+    print(f"  every field  : {n_rays / t_all / 1e6:6.2f} M rays/s (the whole SurfaceInteraction stored)")
+    print(f"  + BSDF sample: {n_rays / t_bounce / 1e6:6.2f} M rays/s (intersect, bsdf.sample, spawn: "
+          f"a bounce without records or roulette)")
     print(f"preliminary    : {n_rays / t_pre / 1e6:6.2f} M rays/s")
     print(f"ratio tracing / ray_intersect      : {t_full / t_trace:.2f}  (target >= 0.8)")
+    print(f"ratio tracing / every field        : {t_all / t_trace:.2f}")
+    print(f"ratio tracing / + BSDF sample      : {t_bounce / t_trace:.2f}")
     print(f"ratio tracing / preliminary        : {t_pre / t_trace:.2f}")
     if a.history:
         kernel_breakdown(lambda: trace_photons(scene, a.photons, seed=1).position)
