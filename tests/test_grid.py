@@ -233,7 +233,8 @@ def test_scan_gives_the_same_sums_bit_for_bit_and_position_the_point(index):
     def fn(j, d2, m, x):
         # a sum whose float rounding depends on the order of the terms
         wj = dr.gather(mi.Float, data, j, m)
-        return (wj * 1e3 + dr.sqrt(d2), mi.Float(dr.squared_norm(x - dr.gather(mi.Point3f, pos, j, m))))
+        off = dr.squared_norm(x - dr.gather(mi.Point3f, pos, j, m))
+        return wj * 1e3 + dr.sqrt(d2), mi.Float(off)
 
     out = {}
     for scan in (0, 1, 2, 4):

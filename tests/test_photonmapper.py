@@ -275,7 +275,7 @@ def test_irradiance_cache_lookups_match_brute_force():
     n = 1500
     pick = rng.integers(0, m, n)
     o = mi.Point3f(*(mi.Float(P[pick, c] + 1e-3 * N[pick, c]) for c in range(3)))
-    u = mi.Point2f(mi.Float(rng.random(n).astype(np.float32)), mi.Float(rng.random(n).astype(np.float32)))
+    u = mi.Point2f(*(mi.Float(rng.random(n).astype(np.float32)) for _ in range(2)))
     d = mi.Frame3f(mi.Normal3f(*(mi.Float(N[pick, c]) for c in range(3)))).to_world(
         mi.warp.square_to_cosine_hemisphere(u))
     si = scene.ray_intersect(mi.Ray3f(o, d))
