@@ -64,9 +64,6 @@ NULL_ADVICE = {
     "hair": "use roughdielectric or principled, or render with Mitsuba's path",
 }
 DENSITY = ("photonmapper", "sppm", "ppm")
-SAMPLER_COUNT = ("camera_samples K > 1 must be a count the sampler keeps: it rounds K up (to "
-                 "a square, a prime's square) and Film.camera_rays then fails with 'sample_count "
-                 "should be a multiple of samples_per_wavefront' (K = 8 did; 4 works)")
 PM_METER = ("measured -83 % (radiancemeter) and -76 % (distant) against path, cause not "
             "found yet; use sppm or ppm")
 PM_METERS = ("RadianceMeter", "DistantSensorImpl")
@@ -693,8 +690,9 @@ def _build_table() -> list:
           for f, g in (("gaussian", "film1"), ("tent", "film2"), ("mitchell", "film3"),
                        ("catmullrom", "film4"), ("lanczos", "film5"))],
         Entry("rfilter", "box", edit=BASE),
-        *[Entry("sampler", k, edit=_sampler(k), group=g,
-                limited=_r(SAMPLER_COUNT, "sppm") if k in ("stratified", "orthogonal") else {})
+        # (A pass of a count the sampler rounds, e.g. sppm's camera_samples 8 with
+        # stratified, draws independent samples: Film.camera_rays.)
+        *[Entry("sampler", k, edit=_sampler(k), group=g)
           for k, g in (("stratified", "film1"), ("multijitter", "film2"), ("orthogonal", "film3"),
                        ("ldsampler", "film4"))],
         Entry("sampler", "independent", edit=BASE),
