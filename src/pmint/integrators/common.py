@@ -61,7 +61,12 @@ class Film:
         reproducible whatever the number of passes a render is split into.
         """
         sampler = self.sensor.sampler().clone()
-        sampler.set_sample_count(spp)
+        level = mi.log_level()
+        mi.set_log_level(mi.LogLevel.Error)   # (its warning that it rounds: handled below)
+        try:
+            sampler.set_sample_count(spp)
+        finally:
+            mi.set_log_level(level)
         if sampler.sample_count() != spp:
             # The sensor's sampler takes only some counts (stratified and ldsampler: squares
             # or powers of two, ...) and rounded this one: this pass's samples are
