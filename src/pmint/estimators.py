@@ -15,14 +15,13 @@ optional kernel weights photons by distance to reduce blur at edges:
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
 
-from .tracing.records import (decode_flux, encode_flux, oct_decode, oct_encode, position_key,
-                              unpack_depth, unpack_normal)
+from .tracing.records import (decode_flux, encode_flux, flux_scale_for, oct_decode, oct_encode,
+                              position_key, unpack_depth, unpack_normal)
 from .tracing.transport import diffuse_only, has_smooth_transmission
 
 KERNELS = ("box", "cone", "epanechnikov")
@@ -287,11 +286,10 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     # The cache in grid order, its grid index-free: a lookup reads a cell's points, normals
     # and irradiance from neighbouring memory, and the grid keeps no order (4 B per point less).
     grid = HashGrid(p, radius, index=False)
-    # A power of two above the largest channel (encode_flux holds channels below 511/512 of it).
     E = dr.select(dr.isfinite(E), E, 0.0)   # (a code holds finite values only)
     e_max = float(dr.max(dr.max(E, axis=0))[0]) if dr.size_v(mi.Spectrum) > 1 else 1.0
-    scale = 2.0 ** (math.ceil(math.log2(e_max)) + 1) if e_max > 0 and math.isfinite(e_max) else 1.0
-    scale = dr.opaque(mi.Float, scale)   # a literal would compile a lookup kernel per scale
+    # A literal scale would compile a lookup kernel per scale.
+    scale = dr.opaque(mi.Float, flux_scale_for(e_max, headroom_bits=1))
     e_code = encode_flux(E, scale, position_key(p))
     code, e_code = grid.permute((oct_encode(n_o, CACHE_NORMAL_BITS), e_code))
     dr.eval(code, e_code)

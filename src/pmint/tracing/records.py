@@ -114,15 +114,16 @@ def unpack_caustic(code) -> mi.Bool:
 
 # ---------------------------------------------------------------------- shared-exponent flux
 
-def flux_scale_for(flux_per_path: float) -> float:
-    """The map's flux scale S: a power of two 2^SCALE_HEADROOM_BITS above ``flux_per_path``
+def flux_scale_for(flux_per_path: float, headroom_bits: int = SCALE_HEADROOM_BITS) -> float:
+    """The map's flux scale S: a power of two 2^headroom_bits above ``flux_per_path``
     (the largest channel of Φ_total / N). Russian roulette keeps the largest channel of a
     photon's flux at most that of its emission; the headroom covers BSDF weights above one
     and emitters that sample their emission unevenly. Larger channels are clamped (counted
-    by :func:`flux_clamped`)."""
+    by :func:`flux_clamped`). (The irradiance cache passes its known largest value and a
+    headroom of 1 bit: encode_flux holds channels below 511/512 of S.)"""
     if not (flux_per_path > 0 and math.isfinite(flux_per_path)):
         return 1.0
-    return 2.0 ** (math.ceil(math.log2(flux_per_path)) + SCALE_HEADROOM_BITS)
+    return 2.0 ** (math.ceil(math.log2(flux_per_path)) + headroom_bits)
 
 
 def _pow2(k) -> mi.Float:
