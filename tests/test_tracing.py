@@ -220,14 +220,70 @@ def test_passes_without_a_pilot_store_the_same_photons(monkeypatch):
     two = trace_photons(scene, n, seed=4, max_depth=5)
     assert calls == [photons.PILOT_PATHS, n - photons.PILOT_PATHS]
 
-    def records(pm):
-        cols = [np.array(pm.position).reshape(3, -1), np.array(pm.flux_code).reshape(-1, len(pm)),
-                np.array(pm.wi_code)[None], np.array(pm.nd_code)[None]]
-        rec = np.concatenate([c.view(np.uint32) for c in cols]).T
-        return rec[np.lexsort(rec.T[::-1])]
-
     assert len(one) == len(two) > n
-    assert np.array_equal(records(one), records(two))
+    assert np.array_equal(sorted_records(one), sorted_records(two))
+
+
+def sorted_records(pm):
+    """A map's records as rows of their 32-bit words, sorted (maps equal up to order)."""
+    cols = [np.array(pm.position).reshape(3, -1), np.array(pm.flux_code).reshape(-1, len(pm)),
+            np.array(pm.wi_code)[None], np.array(pm.nd_code)[None]]
+    rec = np.concatenate([c.view(np.uint32) for c in cols]).T
+    return rec[np.lexsort(rec.T[::-1])]
+
+
+def _tail_scenes():
+    glass = mi.cornell_box()
+    glass["large-box"]["bsdf"] = {"type": "dielectric"}
+    glass["small-box"]["bsdf"] = {"type": "conductor"}
+    mask = mi.cornell_box()
+    mask["pane"] = {"type": "rectangle", "bsdf": {"type": "mask", "opacity": 0.3,
+                                                  "material": diffuse([0.7] * 3)},
+                    "to_world": mi.ScalarTransform4f().translate([0, 0.5, 0]).rotate(
+                        [1, 0, 0], 90).scale(0.6)}
+    fog = mi.cornell_box()
+    fog["fog"] = {"type": "homogeneous", "sigma_t": 0.5, "albedo": 0.8, "id": "fog"}
+    fog["light"]["exterior"] = {"type": "ref", "id": "fog"}
+    fog["sensor"]["medium"] = {"type": "ref", "id": "fog"}
+    return {"glass": glass, "mask": mask, "fog": fog}
+
+
+@pytest.mark.parametrize("case, caustic_only", [("glass", False), ("glass", True),
+                                                ("mask", False), ("fog", False)])
+def test_tail_loop_stores_the_wavefronts_records(monkeypatch, case, caustic_only):
+    """Russian roulette's tail traced in one symbolic loop (photons._trace_tail) stores the
+    records, rays and counts of the wavefront, bit for bit up to order: per path the same
+    bounce and the same random numbers. Also with the loop handing paths back to the
+    wavefront after TAIL_STEPS = 3 bounces, and with the whole pass in the loop."""
+    from pmint.tracing import photons
+    scene = mi.load_dict(_tail_scenes()[case])
+    n = 20_000
+    out = {}
+    for name, lanes, steps in [("wavefront", 0, 32), ("default", photons.TAIL_LANES, 32),
+                               ("loop", 1 << 30, 32), ("hand-back", 1 << 30, 3)]:
+        monkeypatch.setattr(photons, "TAIL_LANES", lanes)
+        monkeypatch.setattr(photons, "TAIL_STEPS", steps)
+        out[name] = trace_photons(scene, n, seed=6, caustic_only=caustic_only)
+    ref = out.pop("wavefront")
+    assert len(ref) > n // 10
+    if case == "fog":
+        assert len(ref.volume) > n // 10
+    for name, pm in out.items():
+        assert (len(pm), pm.n_rays, pm.n_dropped, pm.n_capped) == \
+            (len(ref), ref.n_rays, ref.n_dropped, ref.n_capped), name
+        assert np.array_equal(sorted_records(pm), sorted_records(ref)), name
+        if case == "fog":
+            assert np.array_equal(sorted_records(pm.volume), sorted_records(ref.volume)), name
+
+
+def test_tail_loop_counts_paths_at_the_safety_cap(monkeypatch):
+    """Albedo 1 and no max_depth: every path runs to SAFETY_MAX_DEPTH, in and out of the
+    tail loop (32 bounces a run), and is counted once."""
+    from pmint.tracing import photons
+    scene = mi.load_dict(closed_sphere(1.0))
+    pm = trace_photons(scene, 300, seed=1)
+    assert pm.n_capped == 300
+    assert pm.n_rays == 300 * photons.SAFETY_MAX_DEPTH
 
 
 def test_photons_far_from_the_origin_start_on_their_light():

@@ -5,16 +5,17 @@ import drjit as dr
 import mitsuba as mi
 
 
-def concat(arrays: list):
+def concat(arrays: list, copy: bool = False):
     """Concatenate dynamic arrays of one type, including static-of-dynamic ones (Point3f, Color3f).
 
     Scatters at opaque offsets: ``dr.concat`` bakes each part's offset into its kernel,
     so a photon pass with a different number of records per bounce compiled new kernels
-    every pass.
+    every pass. ``copy``: a single part is copied by the same kernel too (else returned),
+    so a caller runs the same kernels whatever the number of parts.
     """
     if not arrays:
         raise ValueError("concat: nothing to concatenate")
-    if len(arrays) == 1:
+    if len(arrays) == 1 and not copy:
         return arrays[0]
     tp = type(arrays[0])
     out = dr.empty(tp, sum(dr.width(a) for a in arrays))

@@ -2,7 +2,9 @@
 
 Photons are emitted with :mod:`pmint.tracing.emission`, traced as a wavefront
 (one batch of rays per bounce, compacted with ``dr.compress`` so that dead paths
-cost nothing: measured faster than one symbolic loop, see DRJIT_NOTES), and at
+cost nothing: measured faster than one symbolic loop, see DRJIT_NOTES) until
+Russian roulette has left a few thousand paths, which one symbolic loop finishes
+(``_trace_tail``: a launch per bounce costs more than such a bounce), and at
 each interaction:
 
 1. stored at every non-delta surface (also where the photon is then absorbed):
@@ -30,6 +32,7 @@ from dataclasses import dataclass, field
 import drjit as dr
 import mitsuba as mi
 
+from ..integrators.common import while_active
 from ..util import concat
 from .emission import EmitterPowers, emitter_powers, sample_emission
 from .rays import spawn_ray
@@ -65,6 +68,14 @@ RECORD_PEAK_FACTOR = 2
 #: pilot's 16 K paths predict a pass to ~1 %); arrays that fill up grow by RESERVE_GROWTH.
 RESERVE_MARGIN = 0.05
 RESERVE_GROWTH = 1.25
+#: A chunk's wavefront of at most this many live paths (Russian roulette's tail) is traced
+#: on in one symbolic loop (_trace_tail), TAIL_STEPS bounces at a time, its records written
+#: to TAIL_STEPS slots per path: 13 MB at most (twice with media). Measured at 250 K paths
+#: (/tmp A/B, one process): 1.04-1.11x at max_depth 10, 1.24-1.64x unbounded; 4 K-32 K
+#: lanes were alike. A constant, like PILOT_FREE_BYTES: the records' order, hence float
+#: sums, is the same on every machine.
+TAIL_LANES = 1 << 14
+TAIL_STEPS = 32
 #: After this many delta scatterings in a row, Russian roulette survives with at most
 #: DELTA_RUN_Q (flux / q: unbiased). Far from the origin a ray offset can start a photon
 #: inside a glass sphere that rests on the floor, at an angle of total internal reflection:
@@ -375,13 +386,15 @@ class _RecordStore:
 
     def finish(self) -> list:
         if self.buf is None:
-            # Column by column, each part's column released once copied.
+            # Column by column, each part's column released once copied. One part is
+            # copied too: a small pass is one part, or two where its tail loop handed paths
+            # back (_trace_tail), and both run the same kernels (none new in a later pass).
             cols = []
             for c in range(4):
                 col = [p[c] for p in self.parts]
                 for p in self.parts:
                     p[c] = None
-                cols.append(concat(col))
+                cols.append(concat(col, copy=True))
                 del col
             self.parts = []
             return cols
@@ -403,14 +416,16 @@ def _default_budget() -> int:
 
 def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic_only, scale,
                  sink, null=False, media=None, em_media=None, vsink=None):
-    """One wavefront chunk of photon paths [offset, offset + n) of the pass; ``sink`` gets its
-    encoded records, one list [position, flux, wi, normal|depth|caustic] per bounce.
+    """One chunk of photon paths [offset, offset + n) of the pass; ``sink`` gets its encoded
+    records, lists [position, flux, wi, normal|depth|caustic]. A wavefront (one compacted
+    kernel per bounce) while more than TAIL_LANES paths are alive, then :func:`_trace_tail`
+    (one symbolic loop): the same bounce (:func:`_bounce`) and, per path, the same random
+    numbers, so the same records either way (in another order).
     ``null``: the scene has null BSDF components; a photon sampling one passes through and
     the pass counts no segment (depth) and no delta scattering (tracing/transport.py).
     ``media`` (a SceneMedia that is present): photons carry their medium, sample a free
     flight on every segment and scatter at real collisions (tracing/media.py), whose records
     go to ``vsink``; ``em_media`` is the table of the emitters' media."""
-    scale_o = dr.opaque(mi.Float, scale)
     has_media = bool(media)
     # One PCG32 stream per global path index (the constructor adds arange(n) to both).
     init = (int(seed) * 0x9E3779B97F4A7C15 + 0x853C49E6748FEA9B) % (1 << 64)
@@ -423,16 +438,18 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
     bent = dr.full(mi.Bool, False, n)      # at least one delta reflection/refraction
     run = dr.zeros(mi.UInt32, n)           # delta scatterings in a row just before the hit
     alive = dr.max(flux, axis=0) > 0
-    ctx = mi.BSDFContext(mi.TransportMode.Importance)
-    dropped, capped, clamped, rays = 0, 0, 0, 0
     state = [ray, flux, depth, specular, bent, run]
     if has_media:
         medium = dr.gather(mi.MediumPtr, em_media, em_idx)
-        channel = sample_channel(rng.next_float32(), media.spectral)
-        state += [medium, channel]
-        pctx = phase_context()
-        pctx.mode = mi.TransportMode.Importance
-    dr.eval(*state, rng.state, alive)
+        state += [medium, sample_channel(rng.next_float32(), media.spectral)]
+    k = _Pass(scene, cap, rr_depth, caustic_only, scale, null, media)
+    volume = has_media and not caustic_only
+    # Stored, every lane its own (literals such as depth 1, one-lane fields such as the
+    # rays' time, would stay broadcasts): the tail loop's kernel is then the same on the
+    # pass's first bounce and on paths handed back to it after TAIL_STEPS.
+    state = [_widen(x, n) for x in state]
+    dr.make_opaque(*state, rng.state, rng.inc, alive)
+    rays = 0
 
     while True:
         # ----------------------- compact the wavefront -----------------------
@@ -440,7 +457,6 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
         live = dr.width(idx)
         if live == 0:
             break
-        rays += live
         if live == 1:
             # A width-1 wavefront would compile a broadcast variant of every kernel: pad it
             # with a dead copy of the lane (masked out of storing and scattering below).
@@ -449,122 +465,215 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
         pad = dr.arange(mi.UInt32, dr.width(idx)) >= dr.opaque(mi.UInt32, live)
         g = lambda x: dr.gather(type(x), x, idx)
         state = [g(x) for x in state]
-        ray, flux, depth, specular, bent, run = state[:6]
         rng_state, rng_inc = g(rng.state), g(rng.inc)
         rng = mi.PCG32(rng)
         rng.state, rng.inc = rng_state, rng_inc
-
-        # ----------------------- intersect: what to store -----------------------
-        si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=False)
-        flux0 = flux   # before the free flight: Russian roulette compares against it
-        if has_media:
-            medium, channel = state[6], state[7]
-            # The free flight to the surface: a real collision first, or the surface with
-            # the weight Tr/p (1 in gray homogeneous media).
-            mei, scat, fw = free_flight(medium, ray, si.t, rng, channel, ~pad,
-                                        media.heterogeneous)
-            flux = flux * fw
-            scat &= ~pad
-        hit = si.is_valid() & ~pad
-        if has_media:
-            hit &= ~scat
-        bsdf = si.bsdf(ray)
-        smooth = mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-        caustic = specular & bent   # L S+ so far: a caustic photon
-        finite = dr.all(dr.isfinite(flux), axis=0)
-        store = hit & smooth
-        if caustic_only:
-            store &= caustic
-        keep = store & finite
-        bad = store & ~finite
-        n_side = dr.mulsign(si.n, dr.dot(si.n, -ray.d))
-        # Encoded in this bounce's kernel: the wavefront's records are 24 bytes per lane.
-        rec = [si.p, encode_flux(flux, scale_o, position_key(si.p)), oct_encode(-ray.d, WI_BITS),
-               pack_normal_depth(n_side, depth, caustic)]
-        over = keep & flux_clamped(flux, scale_o)
-        if has_media and not caustic_only:
-            # The scattered flux Φ σ_s Tr/p (σ_s/σ_t = the albedo in gray homogeneous media:
-            # no more than the photon's flux, whatever σ_t; Jensen & Christensen 1998).
-            flux_s = flux * mi.Spectrum(mei.sigma_s)
-            finite_s = dr.all(dr.isfinite(flux_s), axis=0)
-            vkeep = scat & finite_s & (dr.max(flux_s, axis=0) > 0)
-            bad |= scat & ~finite_s
-            vrec = [mei.p, encode_flux(flux_s, scale_o, position_key(mei.p)),
-                    oct_encode(-ray.d, WI_BITS), pack_normal_depth(-ray.d, depth, caustic)]
-            over |= vkeep & flux_clamped(flux_s, scale_o)
-
-        # ----------------------- scatter (importance transport) -----------------------
-        go = hit & finite
-        if caustic_only:
-            # Nothing after a non-delta vertex can be a caustic photon (a null pass through
-            # one, e.g. a mask's cut-outs, is no vertex: checked once sampled, below).
-            go &= (~smooth | has_null(bsdf.flags())) if null else ~smooth
-        bs, bsdf_w = bsdf.sample(ctx, si, rng.next_float32(),
-                                 mi.Point2f(rng.next_float32(), rng.next_float32()), go)
-        flux_new = flux * bsdf_w
-        go &= (bs.pdf > 0) & (dr.max(flux_new, axis=0) > 0)
-        if caustic_only and null:
-            go &= ~smooth | is_null_pass(bs)
-        wo = si.to_world(bs.wo)
-        n_ray = spawn_ray(si, wo)
-        is_delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
-        if has_media and not caustic_only:
-            # A real collision scatters: σ_s times the phase function's sampling weight.
-            go_m = scat & finite_s
-            phase = mei.medium.phase_function()
-            wo_m, phase_w, phase_pdf = phase.sample(
-                pctx, mei, rng.next_float32(), mi.Point2f(rng.next_float32(), rng.next_float32()),
-                go_m)
-            flux_m = flux_s * phase_w
-            go_m &= (phase_pdf > 0) & (dr.max(flux_m, axis=0) > 0)
-            flux_new = dr.select(go_m, flux_m, flux_new)
-            n_ray = dr.select(go_m, spawn_from_medium(mei, wo_m), n_ray)
-            is_delta &= ~go_m
-            go |= go_m
-        # Russian roulette (seed: q = min(1, max Φ_tentative / max Φ)).
-        q = dr.minimum(1.0, dr.max(flux_new, axis=0) / dr.maximum(dr.max(flux0, axis=0), 1e-30))
-        q = dr.select(depth >= rr_depth, q, 1.0)
-        q = dr.select(run >= DELTA_RUN, dr.minimum(q, DELTA_RUN_Q), q)
-        go &= rng.next_float32() < q
-        n_flux = dr.select(go, flux_new / dr.maximum(q, 1e-30), 0.0)
-        n_specular = specular & is_delta   # (a null pass keeps a caustic path caustic)
-        n_run = dr.select(is_delta, run + 1, 0)
-        n_depth = depth + 1   # evaluated below: a lazy chain would grow one op per bounce
-        if null:
-            passed = is_null_pass(bs) & hit
-            n_run = dr.select(passed, run, n_run)
-            n_depth = dr.select(passed, depth, n_depth)
-        n_bent = bent | (hit & (mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaReflection)
-                                | mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaTransmission)))
-        at_cap = go & (depth >= cap)
-        alive = go & (depth < cap)
-        n_state = [n_ray, n_flux, n_depth, n_specular, n_bent, n_run]
-        if has_media:
-            # Leaving a surface that bounds a medium: the medium of the side it leaves into.
-            n_state += [dr.select(hit, after_surface(si, wo, medium), medium), channel]
+        if live <= TAIL_LANES:
+            state, rng, alive, steps = _trace_tail(k, state, rng, ~pad, sink, vsink)
+            rays += steps
+            continue
+        rays += live
+        b = _bounce(k, state, rng, ~pad)
         # One kernel per bounce: intersection, BSDF sampling and the records to store.
-        if has_media and not caustic_only:
-            dr.eval(keep, vkeep, bad, over, at_cap, alive, *n_state, rng.state, *rec, *vrec)
-        else:
-            dr.eval(keep, bad, over, at_cap, alive, *n_state, rng.state, *rec)
-
-        sidx = dr.compress(keep)
-        if dr.width(sidx) > 0:
-            rec = [dr.gather(type(x), x, sidx) for x in rec]
-            dr.eval(*rec)
-            sink(rec)
-        if has_media and not caustic_only:
-            vidx = dr.compress(vkeep)
-            if dr.width(vidx) > 0:
-                vrec = [dr.gather(type(x), x, vidx) for x in vrec]
-                dr.eval(*vrec)
-                vsink(vrec)
-            del vrec, mei
-        del rec, si, bsdf   # the wavefront's arrays go before the next bounce's are made
-        n_bad, n_cap, n_over = dr.count(bad), dr.count(at_cap), dr.count(over)
-        dr.eval(n_bad, n_cap, n_over)
-        dropped += int(n_bad[0])
-        capped += int(n_cap[0])
-        clamped += int(n_over[0])
-        state = n_state
+        dr.eval(b.alive, *b.state, rng.state, rng.inc, *b.rec, b.keep,
+                *((*b.vrec, b.vkeep) if volume else ()))
+        for rec, keep, out in ((b.rec, b.keep, sink),) + (((b.vrec, b.vkeep, vsink),)
+                                                          if volume else ()):
+            sidx = dr.compress(keep)
+            if dr.width(sidx) > 0:
+                rec = [dr.gather(type(x), x, sidx) for x in rec]
+                dr.eval(*rec)
+                out(rec)
+        state, alive = b.state, b.alive
+        del b, rec   # the wavefront's arrays go before the next bounce's are made
+    dropped, capped, clamped = (int(c) for c in k.counts.numpy())
     return dropped, (capped if cap == SAFETY_MAX_DEPTH else 0), clamped, rays
+
+
+def _widen(x, n: int):
+    """``x`` (an array or a Dr.Jit struct such as Ray3f) with its one-lane leaves made ``n``
+    lanes wide."""
+    fields = getattr(type(x), "DRJIT_STRUCT", None)
+    if fields:
+        for f in fields:
+            setattr(x, f, _widen(getattr(x, f), n))
+        return x
+    return dr.gather(type(x), x, dr.zeros(mi.UInt32, n)) if dr.width(x) == 1 < n else x
+
+
+class _Pass:
+    """What every bounce of a chunk shares: the scene, the pass's parameters, the contexts,
+    and ``counts`` (dropped, capped, clamped records), added to by the bounce kernels
+    themselves (atomics on rare events: no reduction and host read per bounce)."""
+
+    def __init__(self, scene, cap, rr_depth, caustic_only, scale, null, media):
+        self.scene, self.cap, self.rr_depth = scene, cap, rr_depth
+        self.caustic_only, self.null, self.media = caustic_only, null, media
+        self.scale = dr.opaque(mi.Float, scale)
+        self.ctx = mi.BSDFContext(mi.TransportMode.Importance)
+        if media:
+            self.pctx = phase_context()
+            self.pctx.mode = mi.TransportMode.Importance
+        self.counts = dr.zeros(mi.UInt32, 3)
+        dr.make_opaque(self.counts)
+
+    def count(self, which: int, mask) -> None:
+        dr.scatter_add(self.counts, mi.UInt32(1), mi.UInt32(which), mask,
+                       mode=dr.ReduceMode.Direct)
+
+
+@dataclass
+class _Bounced:
+    state: list      # the next segment's [ray, flux, depth, specular, bent, run (, medium, channel)]
+    alive: object    # the path goes on
+    rec: list        # the surface record of this hit, encoded; stored where ``keep``
+    keep: object
+    vrec: list = None   # the volume record of a real medium collision; stored where ``vkeep``
+    vkeep: object = None
+
+
+def _bounce(k: _Pass, state, rng, active) -> _Bounced:
+    """One bounce of the lanes in ``active``: intersect (and the free flight in media),
+    encode the record to store, sample the BSDF (or the phase function) in importance
+    transport, Russian roulette. Random numbers from ``rng`` (advanced in place) in the
+    order free flight, BSDF (3), phase function (3), roulette (1)."""
+    scene, media, null, caustic_only = k.scene, k.media, k.null, k.caustic_only
+    has_media = bool(media)
+    ray, flux, depth, specular, bent, run = state[:6]
+    si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=False, active=active)
+    flux0 = flux   # before the free flight: Russian roulette compares against it
+    if has_media:
+        medium, channel = state[6], state[7]
+        # The free flight to the surface: a real collision first, or the surface with
+        # the weight Tr/p (1 in gray homogeneous media).
+        mei, scat, fw = free_flight(medium, ray, si.t, rng, channel, active,
+                                    media.heterogeneous)
+        flux = flux * fw
+        scat &= active
+    hit = si.is_valid() & active
+    if has_media:
+        hit &= ~scat
+    bsdf = si.bsdf(ray)
+    smooth = mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+    caustic = specular & bent   # L S+ so far: a caustic photon
+    finite = dr.all(dr.isfinite(flux), axis=0)
+    store = hit & smooth
+    if caustic_only:
+        store &= caustic
+    keep = store & finite
+    bad = store & ~finite
+    n_side = dr.mulsign(si.n, dr.dot(si.n, -ray.d))
+    # Encoded in the bounce's kernel: 24 bytes per lane.
+    rec = [si.p, encode_flux(flux, k.scale, position_key(si.p)), oct_encode(-ray.d, WI_BITS),
+           pack_normal_depth(n_side, depth, caustic)]
+    over = keep & flux_clamped(flux, k.scale)
+    vrec = vkeep = None
+    if has_media and not caustic_only:
+        # The scattered flux Φ σ_s Tr/p (σ_s/σ_t = the albedo in gray homogeneous media:
+        # no more than the photon's flux, whatever σ_t; Jensen & Christensen 1998).
+        flux_s = flux * mi.Spectrum(mei.sigma_s)
+        finite_s = dr.all(dr.isfinite(flux_s), axis=0)
+        vkeep = scat & finite_s & (dr.max(flux_s, axis=0) > 0)
+        bad |= scat & ~finite_s
+        vrec = [mei.p, encode_flux(flux_s, k.scale, position_key(mei.p)),
+                oct_encode(-ray.d, WI_BITS), pack_normal_depth(-ray.d, depth, caustic)]
+        over |= vkeep & flux_clamped(flux_s, k.scale)
+
+    # ----------------------- scatter (importance transport) -----------------------
+    go = hit & finite
+    if caustic_only:
+        # Nothing after a non-delta vertex can be a caustic photon (a null pass through
+        # one, e.g. a mask's cut-outs, is no vertex: checked once sampled, below).
+        go &= (~smooth | has_null(bsdf.flags())) if null else ~smooth
+    bs, bsdf_w = bsdf.sample(k.ctx, si, rng.next_float32(),
+                             mi.Point2f(rng.next_float32(), rng.next_float32()), go)
+    flux_new = flux * bsdf_w
+    go &= (bs.pdf > 0) & (dr.max(flux_new, axis=0) > 0)
+    if caustic_only and null:
+        go &= ~smooth | is_null_pass(bs)
+    wo = si.to_world(bs.wo)
+    n_ray = spawn_ray(si, wo)
+    is_delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+    if has_media and not caustic_only:
+        # A real collision scatters: σ_s times the phase function's sampling weight.
+        go_m = scat & finite_s
+        phase = mei.medium.phase_function()
+        wo_m, phase_w, phase_pdf = phase.sample(
+            k.pctx, mei, rng.next_float32(), mi.Point2f(rng.next_float32(), rng.next_float32()),
+            go_m)
+        flux_m = flux_s * phase_w
+        go_m &= (phase_pdf > 0) & (dr.max(flux_m, axis=0) > 0)
+        flux_new = dr.select(go_m, flux_m, flux_new)
+        n_ray = dr.select(go_m, spawn_from_medium(mei, wo_m), n_ray)
+        is_delta &= ~go_m
+        go |= go_m
+    # Russian roulette (seed: q = min(1, max Φ_tentative / max Φ)).
+    q = dr.minimum(1.0, dr.max(flux_new, axis=0) / dr.maximum(dr.max(flux0, axis=0), 1e-30))
+    q = dr.select(depth >= k.rr_depth, q, 1.0)
+    q = dr.select(run >= DELTA_RUN, dr.minimum(q, DELTA_RUN_Q), q)
+    go &= rng.next_float32() < q
+    n_flux = dr.select(go, flux_new / dr.maximum(q, 1e-30), 0.0)
+    n_specular = specular & is_delta   # (a null pass keeps a caustic path caustic)
+    n_run = dr.select(is_delta, run + 1, 0)
+    n_depth = depth + 1
+    if null:
+        passed = is_null_pass(bs) & hit
+        n_run = dr.select(passed, run, n_run)
+        n_depth = dr.select(passed, depth, n_depth)
+    n_bent = bent | (hit & (mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaReflection)
+                            | mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaTransmission)))
+    k.count(0, bad)
+    k.count(1, go & (depth >= k.cap))
+    k.count(2, over)
+    n_state = [n_ray, n_flux, n_depth, n_specular, n_bent, n_run]
+    if has_media:
+        # Leaving a surface that bounds a medium: the medium of the side it leaves into.
+        n_state += [dr.select(hit, after_surface(si, wo, medium), medium), channel]
+    return _Bounced(n_state, go & (depth < k.cap), rec, keep, vrec, vkeep)
+
+
+def _trace_tail(k: _Pass, state, rng, go, sink, vsink):
+    """Russian roulette's tail: the paths ``go`` of a small wavefront (at most TAIL_LANES),
+    traced on in ONE symbolic loop of :func:`_bounce` for up to TAIL_STEPS bounces each,
+    instead of a compacted kernel per bounce (each costs ~1 ms of tracing and launching
+    however few its lanes: a 250 K-path pass had 40 of its 49 bounces below 5 K lanes).
+    Records go to slot (lane, step) of TAIL_STEPS x lanes arrays and are compacted once
+    (a deterministic order, unlike atomic counters). Returns the state after the loop, the
+    paths still alive (they reached TAIL_STEPS: the wavefront takes them on) and the rays
+    traced."""
+    w = dr.width(go)
+    base = dr.arange(mi.UInt32, w) * TAIL_STEPS
+    volume = bool(k.media) and not k.caustic_only
+    outs = [(sink, [dr.empty(t, w * TAIL_STEPS) for t in _RecordStore.types()],
+             dr.zeros(mi.Bool, w * TAIL_STEPS))]
+    if volume:
+        outs.append((vsink, [dr.empty(t, w * TAIL_STEPS) for t in _RecordStore.types()],
+                     dr.zeros(mi.Bool, w * TAIL_STEPS)))
+    for _, buf, kept in outs:
+        dr.make_opaque(kept)
+        dr.eval(*buf)
+
+    def body(step, running, go, rng, *st):
+        b = _bounce(k, list(st), rng, running)
+        slot = base + step
+        for (_, buf, kept), rec, keep in zip(outs, (b.rec, b.vrec), (b.keep, b.vkeep)):
+            for x, y in zip(buf, rec):
+                dr.scatter(x, y, slot, keep)
+            dr.scatter(kept, True, slot, keep)
+        step = step + 1
+        return (step, b.alive & (step < TAIL_STEPS), b.alive, rng, *b.state)
+
+    start = (dr.opaque(mi.UInt32, 0, w), mi.Bool(go), mi.Bool(go), mi.PCG32(rng), *state)
+    labels = ("step", "running", "go", "rng") + tuple(f"s{i}" for i in range(len(state)))
+    step, _, go, rng, *state = while_active(start, body, labels, "pmint photon tail")
+    # One eval of every output (rng.inc too): an output left lazy would run the loop's
+    # kernel (and its scatters) again when read.
+    dr.eval(step, go, rng.state, rng.inc, *state, *(x for o in outs for x in o[1] + [o[2]]))
+    steps = int(dr.sum(step)[0])
+    for out, buf, kept in outs:
+        sidx = dr.compress(kept)
+        if dr.width(sidx) > 0:
+            rec = [dr.gather(type(x), x, sidx) for x in buf]
+            dr.eval(*rec)
+            out(rec)
+    return list(state), rng, go, steps
