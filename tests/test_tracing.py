@@ -241,20 +241,17 @@ def _tail_scenes():
                                                   "material": diffuse([0.7] * 3)},
                     "to_world": mi.ScalarTransform4f().translate([0, 0.5, 0]).rotate(
                         [1, 0, 0], 90).scale(0.6)}
-    fog = mi.cornell_box()
-    fog["fog"] = {"type": "homogeneous", "sigma_t": 0.5, "albedo": 0.8, "id": "fog"}
-    fog["light"]["exterior"] = {"type": "ref", "id": "fog"}
-    fog["sensor"]["medium"] = {"type": "ref", "id": "fog"}
-    return {"glass": glass, "mask": mask, "fog": fog}
+    return {"glass": glass, "mask": mask}
 
 
 @pytest.mark.parametrize("case, caustic_only", [("glass", False), ("glass", True),
-                                                ("mask", False), ("fog", False)])
+                                                ("mask", False)])
 def test_tail_loop_stores_the_wavefronts_records(monkeypatch, case, caustic_only):
     """Russian roulette's tail traced in one symbolic loop (photons._trace_tail) stores the
     records, rays and counts of the wavefront, bit for bit up to order: per path the same
     bounce and the same random numbers. Also with the loop handing paths back to the
-    wavefront after TAIL_STEPS = 3 bounces, and with the whole pass in the loop."""
+    loop again after TAIL_STEPS = 3 bounces, and with the whole pass in the loop. (Scenes
+    with media keep the wavefront: photons.TAIL_LANES.)"""
     from pmint.tracing import photons
     scene = mi.load_dict(_tail_scenes()[case])
     n = 20_000
@@ -266,14 +263,10 @@ def test_tail_loop_stores_the_wavefronts_records(monkeypatch, case, caustic_only
         out[name] = trace_photons(scene, n, seed=6, caustic_only=caustic_only)
     ref = out.pop("wavefront")
     assert len(ref) > n // 10
-    if case == "fog":
-        assert len(ref.volume) > n // 10
     for name, pm in out.items():
         assert (len(pm), pm.n_rays, pm.n_dropped, pm.n_capped) == \
             (len(ref), ref.n_rays, ref.n_dropped, ref.n_capped), name
         assert np.array_equal(sorted_records(pm), sorted_records(ref)), name
-        if case == "fog":
-            assert np.array_equal(sorted_records(pm.volume), sorted_records(ref.volume)), name
 
 
 def test_tail_loop_counts_paths_at_the_safety_cap(monkeypatch):

@@ -70,10 +70,14 @@ RESERVE_MARGIN = 0.05
 RESERVE_GROWTH = 1.25
 #: A chunk's wavefront of at most this many live paths (Russian roulette's tail) is traced
 #: on in one symbolic loop (_trace_tail), TAIL_STEPS bounces at a time, its records written
-#: to TAIL_STEPS slots per path: 13 MB at most (twice with media). Measured at 250 K paths
+#: to TAIL_STEPS slots per path: 13 MB at most. Measured at 250 K paths
 #: (/tmp A/B, one process): 1.04-1.11x at max_depth 10, 1.24-1.64x unbounded; 4 K-32 K
 #: lanes were alike. A constant, like PILOT_FREE_BYTES: the records' order, hence float
-#: sums, is the same on every machine.
+#: sums, is the same on every machine. Not in scenes with media: there the loop's kernel
+#: (free flights, phase sampling) was right, but a later kernel of the same process, SPPM's
+#: volume gather, then failed to compile in Dr.Jit 1.5 ("jit_llvm_compile(): ... invalid
+#: redefinition of function func_..." and an abort: a callable emitted twice), in the full
+#: test suite (tests/test_media.py::test_medium_inside_a_dielectric_against_its_reference).
 TAIL_LANES = 1 << 14
 TAIL_STEPS = 32
 #: After this many delta scatterings in a row, Russian roulette survives with at most
@@ -418,9 +422,9 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
                  sink, null=False, media=None, em_media=None, vsink=None):
     """One chunk of photon paths [offset, offset + n) of the pass; ``sink`` gets its encoded
     records, lists [position, flux, wi, normal|depth|caustic]. A wavefront (one compacted
-    kernel per bounce) while more than TAIL_LANES paths are alive, then :func:`_trace_tail`
-    (one symbolic loop): the same bounce (:func:`_bounce`) and, per path, the same random
-    numbers, so the same records either way (in another order).
+    kernel per bounce) while more than TAIL_LANES paths are alive, then (scenes without
+    media) :func:`_trace_tail`, one symbolic loop: the same bounce (:func:`_bounce`) and,
+    per path, the same random numbers, so the same records either way (in another order).
     ``null``: the scene has null BSDF components; a photon sampling one passes through and
     the pass counts no segment (depth) and no delta scattering (tracing/transport.py).
     ``media`` (a SceneMedia that is present): photons carry their medium, sample a free
@@ -446,7 +450,7 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
     volume = has_media and not caustic_only
     # Stored, every lane its own (literals such as depth 1, one-lane fields such as the
     # rays' time, would stay broadcasts): the tail loop's kernel is then the same on the
-    # pass's first bounce and on paths handed back to it after TAIL_STEPS.
+    # pass's first bounce and on paths that come back to it after TAIL_STEPS.
     state = [_widen(x, n) for x in state]
     dr.make_opaque(*state, rng.state, rng.inc, alive)
     rays = 0
@@ -468,8 +472,8 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
         rng_state, rng_inc = g(rng.state), g(rng.inc)
         rng = mi.PCG32(rng)
         rng.state, rng.inc = rng_state, rng_inc
-        if live <= TAIL_LANES:
-            state, rng, alive, steps = _trace_tail(k, state, rng, ~pad, sink, vsink)
+        if live <= TAIL_LANES and not has_media:
+            state, rng, alive, steps = _trace_tail(k, state, rng, ~pad, sink)
             rays += steps
             continue
         rays += live
@@ -632,48 +636,42 @@ def _bounce(k: _Pass, state, rng, active) -> _Bounced:
     return _Bounced(n_state, go & (depth < k.cap), rec, keep, vrec, vkeep)
 
 
-def _trace_tail(k: _Pass, state, rng, go, sink, vsink):
+def _trace_tail(k: _Pass, state, rng, go, sink):
     """Russian roulette's tail: the paths ``go`` of a small wavefront (at most TAIL_LANES),
     traced on in ONE symbolic loop of :func:`_bounce` for up to TAIL_STEPS bounces each,
     instead of a compacted kernel per bounce (each costs ~1 ms of tracing and launching
     however few its lanes: a 250 K-path pass had 40 of its 49 bounces below 5 K lanes).
-    Records go to slot (lane, step) of TAIL_STEPS x lanes arrays and are compacted once
-    (a deterministic order, unlike atomic counters). Returns the state after the loop, the
-    paths still alive (they reached TAIL_STEPS: the wavefront takes them on) and the rays
-    traced."""
+    Surfaces only (TAIL_LANES: not in scenes with media). Records go to slot (lane, step)
+    of TAIL_STEPS x lanes arrays and are compacted once (a deterministic order, unlike
+    atomic counters). Returns the state after the loop, the paths still alive (they
+    reached TAIL_STEPS: the loop takes them on again) and the rays traced."""
+    assert not k.media
     w = dr.width(go)
     base = dr.arange(mi.UInt32, w) * TAIL_STEPS
-    volume = bool(k.media) and not k.caustic_only
-    outs = [(sink, [dr.empty(t, w * TAIL_STEPS) for t in _RecordStore.types()],
-             dr.zeros(mi.Bool, w * TAIL_STEPS))]
-    if volume:
-        outs.append((vsink, [dr.empty(t, w * TAIL_STEPS) for t in _RecordStore.types()],
-                     dr.zeros(mi.Bool, w * TAIL_STEPS)))
-    for _, buf, kept in outs:
-        dr.make_opaque(kept)
-        dr.eval(*buf)
+    buf = [dr.empty(t, w * TAIL_STEPS) for t in _RecordStore.types()]
+    kept = dr.zeros(mi.Bool, w * TAIL_STEPS)
+    dr.make_opaque(kept)
+    dr.eval(*buf)
 
     def body(step, running, go, rng, *st):
         b = _bounce(k, list(st), rng, running)
         slot = base + step
-        for (_, buf, kept), rec, keep in zip(outs, (b.rec, b.vrec), (b.keep, b.vkeep)):
-            for x, y in zip(buf, rec):
-                dr.scatter(x, y, slot, keep)
-            dr.scatter(kept, True, slot, keep)
+        for x, y in zip(buf, b.rec):
+            dr.scatter(x, y, slot, b.keep)
+        dr.scatter(kept, True, slot, b.keep)
         step = step + 1
         return (step, b.alive & (step < TAIL_STEPS), b.alive, rng, *b.state)
 
     start = (dr.opaque(mi.UInt32, 0, w), mi.Bool(go), mi.Bool(go), mi.PCG32(rng), *state)
     labels = ("step", "running", "go", "rng") + tuple(f"s{i}" for i in range(len(state)))
     step, _, go, rng, *state = while_active(start, body, labels, "pmint photon tail")
-    # One eval of every output (rng.inc too): an output left lazy would run the loop's
-    # kernel (and its scatters) again when read.
-    dr.eval(step, go, rng.state, rng.inc, *state, *(x for o in outs for x in o[1] + [o[2]]))
+    # One eval of every output: an output left lazy would run the loop's kernel (and its
+    # scatters) again when read.
+    dr.eval(step, go, rng.state, *state, *buf, kept)
     steps = int(dr.sum(step)[0])
-    for out, buf, kept in outs:
-        sidx = dr.compress(kept)
-        if dr.width(sidx) > 0:
-            rec = [dr.gather(type(x), x, sidx) for x in buf]
-            dr.eval(*rec)
-            out(rec)
+    sidx = dr.compress(kept)
+    if dr.width(sidx) > 0:
+        rec = [dr.gather(type(x), x, sidx) for x in buf]
+        dr.eval(*rec)
+        sink(rec)
     return list(state), rng, go, steps
