@@ -366,7 +366,7 @@ def test_camera_stages_match_the_wavefront_walk(name):
     count = 1024
     out = {}
     for loops in (True, False):
-        pm._camera_loops = loops
+        pm._chain_loops = loops
         L, _ = pm.camera_pass(scene, film, maps, 7, 0, count)
         L = np.array(L).reshape(3, film.n_pixels, count)
         out[loops] = (L.mean(-1), L.var(-1, ddof=1) / count)

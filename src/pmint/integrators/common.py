@@ -201,6 +201,21 @@ def while_active(state, body, labels, label):
     traces every body twice: in vcm the bodies' tracing was a tenth of an iteration.
     Evaluate the outputs needed in one ``dr.eval`` (a body with scatter_inc cannot run
     twice)."""
+    # (New references: the loop rebinds the state's own array objects to its outputs.)
+    incs = [(i, mi.UInt64(x.inc)) for i, x in enumerate(state) if isinstance(x, mi.PCG32)]
     with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False):
-        return dr.while_loop(state, lambda depth, active, *rest: active, body, labels=labels,
-                             label=label)
+        out = dr.while_loop(state, lambda depth, active, *rest: active, body, labels=labels,
+                            label=label)
+    keep_increments(out, incs)
+    keep_increments(state, incs)   # (Dr.Jit updates PyTree state objects in place)
+    return out
+
+
+def keep_increments(out, incs) -> None:
+    """Give the PCG32s of a loop's output state ``out`` the increments ``incs`` ((index,
+    inc) pairs) they had on entry. A loop never changes an increment, but its output is a
+    new variable of the loop, and reading it in a later ``dr.eval`` (a compaction's gather,
+    ``RNG.take``) ran the whole loop a second time (measured on a delta chain walk)."""
+    for i, inc in incs:
+        if isinstance(out[i], mi.PCG32):
+            out[i].inc = inc

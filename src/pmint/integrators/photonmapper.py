@@ -27,7 +27,7 @@ from ..search.grid import HashGrid
 from ..support import check_scene
 from ..tracing.media import (after_surface, march, sample_channel, sample_emitter_medium,
                              scene_media, sensor_medium, SceneMedia, walk_to_event)
-from ..tracing.chains import (delta_chain_emission, delta_chain_loop, delta_flags,
+from ..tracing.chains import (delta_chain_emission, delta_chain_stages, delta_flags,
                                walk_delta_chain)
 from ..tracing.photons import trace_photons
 from ..tracing.rays import sample_emitter_visible, spawn_ray
@@ -236,9 +236,9 @@ class PhotonMapper(mi.SamplingIntegrator):
         self.stats: dict = {}
         self._lobes = SceneLobes(False, False)   # the render's scene's (tracing/transport.py)
         self._media = SceneMedia(False, False, False)   # ... and its media (tracing/media.py)
-        #: The camera pass as symbolic loops where the scene allows (:meth:`camera_stages`);
+        #: Delta chains as symbolic loops where the scene allows (:meth:`chain_loops`);
         #: False: the wavefront walk everywhere (the tests compare the two).
-        self._camera_loops = True
+        self._chain_loops = True
 
     # ------------------------------------------------------------------ maps
     def build_maps(self, scene: mi.Scene, seed: int) -> dict:
@@ -418,8 +418,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         sampler, ray, beta, pos = film.camera_rays(seed, index, count)
         n = dr.width(pos)
         rng = RNG(n, seed_hash(seed, index, 0x5A))
-        if self._camera_loops and not self._media and not self._lobes.null and \
-                self.max_depth == -1:
+        if self.chain_loops():
             return self.camera_stages(scene, maps, ray, beta, rng, seed, index), pos
         L = accumulator(mi.Spectrum, n)
 
@@ -453,52 +452,32 @@ class PhotonMapper(mi.SamplingIntegrator):
 
     def camera_stages(self, scene, maps, ray, beta, rng, seed, index):
         """The camera pass in scenes without null components or media and with an unlimited
-        max_depth: the walk through delta chains as symbolic loops (tracing/chains.py
-        ``delta_chain_loop``), each to the first vertex with a non-delta lobe, and the
-        shading of those vertices in one batch (:meth:`shade`). Where such a vertex has a
-        delta lobe too (``plastic``: Jensen's split shades it and follows the lobe), its lanes
-        sample the lobe and walk on in the next stage. The same estimator as the wavefront
-        walk (``walk_delta_chain``); a scene without such vertices takes one stage: one loop
-        kernel and one shading batch, instead of a kernel, a compaction and a batch per bounce.
-        Returns L per camera lane."""
+        max_depth (:meth:`chain_loops`): the walk through delta chains as symbolic loops,
+        stage by stage (tracing/chains.py ``delta_chain_stages``), the shading of a stage's
+        non-delta vertices in one batch (:meth:`shade`). Returns L per camera lane."""
         n = max(dr.width(ray.o), dr.width(ray.d))
         L = accumulator(mi.Spectrum, n)
-        lanes = dr.arange(mi.UInt32, n)
         w_e = dr.opaque(mi.Float, 1.0 / self.emission_samples)
-        walk = self.camera_walk_depth()
-        depth = 0
-        ctx = delta_context()
-        for stage in range(walk + 1):
-            emitted, found, ray, beta, depth = delta_chain_loop(
-                scene, ray, beta, rng.pcg, depth, walk, self.hide_emitters, True)
-            add_at(L, emitted * w_e, lanes)
-            dr.eval(L, found, ray, beta, depth, rng.pcg.state)
-            idx = dr.compress(found)
-            if dr.width(idx) == 0:
-                break
-            g = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
-            ray, beta, lanes, depth, rng = g(ray), g(beta), g(lanes), g(depth), rng.take(idx)
-            si = scene.ray_intersect(ray)   # the vertex the loop stopped at (the same ray)
-            dr.eval(si)
+
+        def emitted(e, lanes):
+            add_at(L, e * w_e, lanes)
+
+        def shade(stage, si, beta, lanes):
             # f_r,D part: direct light, caustics, final gathering.
             Lv = self.shade(scene, maps, si, seed_hash(seed, index, 0x3C00 + stage))
             add_at(L, beta * Lv, lanes)
-            # f_r,S part at vertices that have a delta lobe too: the walk goes on through it.
-            bsdf = si.bsdf(ray)
-            _, delta = delta_flags(bsdf.flags(), si.is_valid(), False, None)
-            delta &= depth < dr.opaque(mi.UInt32, walk)
-            bs, w = bsdf.sample(ctx, si, rng.next_1d(), rng.next_2d(), delta)
-            beta = beta * w
-            alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
-            ray = spawn_ray(si, si.to_world(bs.wo))
-            dr.eval(L, alive, beta, ray, rng.pcg.state)
-            idx = dr.compress(alive)
-            if dr.width(idx) == 0:
-                break
-            g = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
-            ray, beta, lanes, depth, rng = g(ray), g(beta), g(lanes), g(depth) + 1, rng.take(idx)
+
+        delta_chain_stages(scene, ray, beta, dr.arange(mi.UInt32, n), rng,
+                           self.camera_walk_depth(), self.hide_emitters, emitted, shade)
         dr.eval(L)
         return L
+
+    def chain_loops(self) -> bool:
+        """Whether delta chains (the camera pass, the final-gather rays') walk as symbolic
+        loops (``delta_chain_stages``): in scenes without media or null components and with
+        an unlimited max_depth (the shading's photon-depth limits are per walk depth)."""
+        return self._chain_loops and not self._media and not self._lobes.null and \
+            self.max_depth == -1
 
     def walk_delta_chain(self, scene, ray, beta, lanes, rng, on_hit, on_smooth, si=None,
                          max_depth=None, medium=None, on_volume=None, maps=None,
@@ -758,6 +737,16 @@ class PhotonMapper(mi.SamplingIntegrator):
             add_at(out, value, lanes)
 
         g = lambda x: dr.gather(type(x), x, idx)
+        if self.chain_loops():
+            def smooth_vertex(stage, si_d, beta, lanes):
+                add_at(out, beta * self.gather_estimate(maps, si_d, si_d.bsdf().flags(), True),
+                       lanes)
+
+            delta_chain_stages(scene, g(next_ray), g(w), idx, rng.take(idx), chain, False,
+                               (lambda e, lanes: add_at(out, e, lanes)) if count_emission
+                               else None, smooth_vertex)
+            dr.eval(out)
+            return out
         self.walk_delta_chain(scene, g(next_ray), g(w), idx, rng.take(idx), emitted, smooth,
                               max_depth=chain, medium=g(medium) if self._media else None,
                               on_volume=in_medium, maps=maps,

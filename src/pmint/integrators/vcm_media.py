@@ -148,7 +148,7 @@ def walk(scene, ray, medium, pcg, channel, active, heterogeneous: bool) -> Segme
              dr.zeros(mi.Bool, n), dr.zeros(mi.UInt32, n), mi.PCG32(pcg))
     ray, medium, _, w, tau, si, mei, vol, _, p2 = dr.while_loop(
         state, lambda *s: s[2], body, label="pmint.vcm.segment")
-    pcg.state, pcg.inc = p2.state, p2.inc
+    pcg.state = p2.state   # (not its inc: common.keep_increments)
     return Segment(si, mei, active & vol, w, medium, tau, ray)
 
 
@@ -184,7 +184,7 @@ def shadow(scene, o, d, dist, medium, pcg, channel, active, heterogeneous: bool)
              mi.MediumPtr(medium), mi.Bool(active), dr.zeros(mi.UInt32, n), mi.PCG32(pcg))
     _, _, tr, tau, _, _, _, p2 = dr.while_loop(state, lambda *s: s[5], body,
                                                label="pmint.vcm.shadow")
-    pcg.state, pcg.inc = p2.state, p2.inc
+    pcg.state = p2.state   # (not its inc: common.keep_increments)
     return dr.select(active, tr, 0.0), tau
 
 

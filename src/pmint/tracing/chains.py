@@ -216,3 +216,49 @@ def delta_chain_emission(scene: mi.Scene, ray: mi.Ray3f, beta, rng, max_depth: i
     ``on_smooth``, with the same random numbers in the same order (the same result up to
     the order of float additions)."""
     return delta_chain_loop(scene, ray, beta, rng.pcg, 0, max_depth, hide_emitters, False)[0]
+
+
+def delta_chain_stages(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, walk: int,
+                       hide_emitters: bool, on_emitted, on_smooth) -> None:
+    """:func:`walk_delta_chain` with an ``on_smooth``, in scenes without null components or
+    media and for walk depths 0 … ``walk``, as stages of :func:`delta_chain_loop`: a stage
+    walks every lane to its first vertex with a non-delta lobe, ``on_smooth(stage, si, beta,
+    lanes)`` shades all those vertices in one batch, and where such a vertex has a delta lobe
+    too (Jensen's split: smooth ``plastic``) its lanes sample the lobe and walk on in the
+    next stage. ``on_emitted(emitted, lanes)`` (None: not wanted) gets each stage's emission
+    seen on the way, β-weighted (walk depth 0 left out if ``hide_emitters``). A scene without
+    such vertices takes one stage: one loop kernel and one shading batch, instead of a
+    kernel, a compaction and a batch per bounce. The wavefront walk's estimator, with other
+    random numbers; ``rng`` (a :class:`pmint.integrators.common.RNG`) per lane."""
+    ctx = delta_context()
+    depth = 0
+    walk_op = dr.opaque(mi.UInt32, walk)
+    for stage in range(walk + 1):
+        emitted, found, ray, beta, depth = delta_chain_loop(
+            scene, ray, beta, rng.pcg, depth, walk, hide_emitters, True)
+        if on_emitted is not None:
+            on_emitted(emitted, lanes)
+        dr.eval(found, ray, beta, depth, rng.pcg.state)   # (and on_emitted's scatter)
+        idx, keep_w = compact(found)
+        if dr.width(idx) == 0:
+            return
+        g = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
+        ray, beta, lanes, depth, rng = g(ray), g(beta) * keep_w, g(lanes), g(depth), rng.take(idx)
+        si = scene.ray_intersect(ray)   # the vertex the loop stopped at (the same ray)
+        dr.eval(si, beta)
+        on_smooth(stage, si, beta, lanes)
+        # f_r,S part at vertices that have a delta lobe too: the walk goes on through it.
+        bsdf = si.bsdf(ray)
+        _, delta = delta_flags(bsdf.flags(), si.is_valid(), False, None)
+        delta &= depth < walk_op
+        bs, w = bsdf.sample(ctx, si, rng.next_1d(), rng.next_2d(), delta)
+        beta = beta * w
+        alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
+        ray = spawn_ray(si, si.to_world(bs.wo))
+        dr.eval(alive, beta, ray, rng.pcg.state)   # (and on_smooth's scatter)
+        idx, keep_w = compact(alive)
+        if dr.width(idx) == 0:
+            return
+        g = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
+        ray, beta, lanes, depth, rng = (g(ray), g(beta) * keep_w, g(lanes), g(depth) + 1,
+                                        rng.take(idx))

@@ -187,7 +187,7 @@ def _delta_tracking(medium, ray, t_surface, pcg, channel, active):
         dr.make_opaque(*state)
     _, _, w, scattered, out, p2, _ = dr.while_loop(state, lambda *s: s[-1], body,
                                                   label="pmint delta tracking")
-    pcg.state, pcg.inc = p2.state, p2.inc
+    pcg.state = p2.state   # (not its inc: common.keep_increments)
     return out, scattered, w
 
 
@@ -332,7 +332,7 @@ def _ratio_tracking(medium, ray, t, pcg, channel, active):
     if not dr.flag(dr.JitFlag.SymbolicScope):
         dr.make_opaque(*state)   # (as in _delta_tracking)
     _, _, tr, p2, _ = dr.while_loop(state, lambda *s: s[-1], body, label="pmint ratio tracking")
-    pcg.state, pcg.inc = p2.state, p2.inc
+    pcg.state = p2.state   # (not its inc: common.keep_increments)
     return dr.select(active, tr, 1.0)
 
 
