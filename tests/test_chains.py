@@ -127,3 +127,76 @@ def test_emission_loop_matches_the_walk(hide):
     # images: one lane of these 32 K).
     seen = (a.max(0) > 0).sum()
     assert seen >= (1 if hide else 100), seen
+
+
+def _plastic_box():
+    """The Cornell box with a smooth plastic floor (a smooth and a delta lobe), a glass and a
+    mirror box."""
+    d = mi.cornell_box()
+    d["floor"]["bsdf"] = {"type": "plastic", "diffuse_reflectance": {"type": "rgb",
+                                                                     "value": 0.4}}
+    d["small-box"]["bsdf"] = {"type": "dielectric"}
+    d["large-box"]["bsdf"] = {"type": "conductor"}
+    d["sensor"]["film"]["width"] = d["sensor"]["film"]["height"] = 32
+    return mi.load_dict(d)
+
+
+@pytest.mark.parametrize("name", ["cornell-box-spheres", "plastic-box"])
+def test_stages_match_the_walk(name):
+    """delta_chain_stages (the photonmapper's camera pass and final-gather chains as stages
+    of symbolic loops) against walk_delta_chain with the same callbacks (Jensen's split:
+    every non-delta vertex shaded, its delta lobe followed too): per lane the same random
+    numbers in the same order, so the same emission and shaded sums up to float rounding.
+    On the plastic floor the reflections go on in a second stage."""
+    from pmint.tracing.chains import delta_chain_stages
+    scene = load_scene(name, res=32) if name != "plastic-box" else _plastic_box()
+    film = Film(scene.sensors()[0])
+    seed, spp = 4, 4
+    _, ray, beta, _ = film.camera_rays(seed, 0, spp)
+    n = film.n_pixels * spp
+    out = {k: (dr.zeros(mi.Spectrum, n), dr.zeros(mi.Spectrum, n)) for k in ("walk", "stages")}
+    stages = []
+
+    def value(si, b):
+        return b * (1.0 + 0.25 * si.p.x + 0.1 * si.p.y)
+
+    def on_hit(depth, si, b, lanes, active):
+        add_at(out["walk"][0], b * si.emitter(scene).eval(si, active), lanes)
+
+    def on_smooth(depth, si, b, lanes, medium):
+        add_at(out["walk"][1], value(si, b), lanes)
+
+    def on_smooth_stage(stage, si, b, lanes):
+        stages.append(stage)
+        add_at(out["stages"][1], value(si, b), lanes)
+
+    walk_delta_chain(scene, ray, beta, dr.arange(mi.UInt32, n), RNG(n, seed), 8,
+                     on_hit=on_hit, on_smooth=on_smooth)
+    delta_chain_stages(scene, ray, beta, dr.arange(mi.UInt32, n), RNG(n, seed), 8, False,
+                       lambda e, lanes: add_at(out["stages"][0], e, lanes), on_smooth_stage)
+    (e1, s1), (e2, s2) = ([np.array(x) for x in out[k]] for k in ("walk", "stages"))
+    np.testing.assert_allclose(e2, e1, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(s2, s1, rtol=1e-5, atol=1e-6)
+    assert s1.sum() > 0 and e1.sum() > 0
+    assert (max(stages) >= 1) == (name == "plastic-box"), stages
+
+
+def test_a_loops_random_stream_read_later_runs_no_kernel():
+    """A loop never changes a PCG32's increment; read after the loop's outputs were
+    evaluated (RNG.take gathers it), it must not run the loop again (it did: the
+    photonmapper's camera stages each traced their delta-chain loop twice)."""
+    from pmint.tracing.chains import delta_chain_loop
+    scene = load_scene("cornell-box-spheres", res=16)
+    film = Film(scene.sensors()[0])
+    _, ray, beta, _ = film.camera_rays(2, 0, 1)
+    rng = RNG(film.n_pixels, 2)
+    dr.eval(rng.pcg.state, rng.pcg.inc)
+    out = delta_chain_loop(scene, ray, beta, rng.pcg, 0, 8, False, True)
+    dr.eval(*out, rng.pcg.state)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        dr.eval(rng.pcg.inc)
+        assert not dr.kernel_history()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)

@@ -238,7 +238,9 @@ def delta_chain_stages(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, walk: i
             scene, ray, beta, rng.pcg, depth, walk, hide_emitters, True)
         if on_emitted is not None:
             on_emitted(emitted, lanes)
-        dr.eval(found, ray, beta, depth, rng.pcg.state)   # (and on_emitted's scatter)
+        # (and on_emitted's scatter; inc too: a gather of the last compaction, stored here in
+        # the loop's kernel rather than by a kernel of its own at the next one)
+        dr.eval(found, ray, beta, depth, rng.pcg.state, rng.pcg.inc)
         idx, keep_w = compact(found)
         if dr.width(idx) == 0:
             return
@@ -255,7 +257,7 @@ def delta_chain_stages(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, walk: i
         beta = beta * w
         alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
         ray = spawn_ray(si, si.to_world(bs.wo))
-        dr.eval(alive, beta, ray, rng.pcg.state)   # (and on_smooth's scatter)
+        dr.eval(alive, beta, ray, rng.pcg.state, rng.pcg.inc)   # (and on_smooth's scatter)
         idx, keep_w = compact(alive)
         if dr.width(idx) == 0:
             return

@@ -666,8 +666,10 @@ def _trace_tail(k: _Pass, state, rng, go, sink):
     labels = ("step", "running", "go", "rng") + tuple(f"s{i}" for i in range(len(state)))
     step, _, go, rng, *state = while_active(start, body, labels, "pmint photon tail")
     # One eval of every output: an output left lazy would run the loop's kernel (and its
-    # scatters) again when read.
-    dr.eval(step, go, rng.state, *state, *buf, kept)
+    # scatters) again when read. rng.inc is the input's (common.keep_increments), a gather
+    # of the compaction: stored here, in the loop's kernel, it needs no kernel of its own
+    # when paths come back to the loop (one that only such passes would run).
+    dr.eval(step, go, rng.state, rng.inc, *state, *buf, kept)
     steps = int(dr.sum(step)[0])
     sidx = dr.compress(kept)
     if dr.width(sidx) > 0:
