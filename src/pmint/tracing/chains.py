@@ -228,8 +228,9 @@ def delta_chain_stages(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, walk: i
     next stage. ``on_emitted(emitted, lanes)`` (None: not wanted) gets each stage's emission
     seen on the way, β-weighted (walk depth 0 left out if ``hide_emitters``). A scene without
     such vertices takes one stage: one loop kernel and one shading batch, instead of a
-    kernel, a compaction and a batch per bounce. The wavefront walk's estimator, with other
-    random numbers; ``rng`` (a :class:`pmint.integrators.common.RNG`) per lane."""
+    kernel, a compaction and a batch per bounce. ``rng`` (a
+    :class:`pmint.integrators.common.RNG`): per lane the wavefront walk's random numbers in
+    its order, so the same sums up to float rounding (tests/test_chains.py)."""
     ctx = delta_context()
     depth = 0
     walk_op = dr.opaque(mi.UInt32, walk)

@@ -70,14 +70,15 @@ RESERVE_MARGIN = 0.05
 RESERVE_GROWTH = 1.25
 #: A chunk's wavefront of at most this many live paths (Russian roulette's tail) is traced
 #: on in one symbolic loop (_trace_tail), TAIL_STEPS bounces at a time, its records written
-#: to TAIL_STEPS slots per path: 13 MB at most. Measured at 250 K paths
-#: (/tmp A/B, one process): 1.04-1.11x at max_depth 10, 1.24-1.64x unbounded; 4 K-32 K
-#: lanes were alike. A constant, like PILOT_FREE_BYTES: the records' order, hence float
-#: sums, is the same on every machine. Not in scenes with media: there the loop's kernel
-#: (free flights, phase sampling) was right, but a later kernel of the same process, SPPM's
-#: volume gather, then failed to compile in Dr.Jit 1.5 ("jit_llvm_compile(): ... invalid
-#: redefinition of function func_..." and an abort: a callable emitted twice), in the full
-#: test suite (tests/test_media.py::test_medium_inside_a_dielectric_against_its_reference).
+#: to TAIL_STEPS slots per path: 13 MB at most. Measured at 250 K paths (/tmp A/B, one
+#: process, three scenes): 1.03-1.06x at max_depth 10, 1.24-1.61x unbounded (sppm's and
+#: photonmapper's default); 4 K-32 K lanes were alike. A constant, like PILOT_FREE_BYTES:
+#: the records' order, hence float sums, is the same on every machine. Not in scenes with
+#: media: there the loop's kernel (free flights, phase sampling) was right, but a later
+#: kernel of the same process, SPPM's volume gather, then failed to compile in Dr.Jit 1.5
+#: ("jit_llvm_compile(): ... invalid redefinition of function func_...", and an abort: a
+#: callable emitted twice), in the full test suite
+#: (tests/test_media.py::test_medium_inside_a_dielectric_against_its_reference).
 TAIL_LANES = 1 << 14
 TAIL_STEPS = 32
 #: After this many delta scatterings in a row, Russian roulette survives with at most
@@ -528,7 +529,8 @@ class _Pass:
 
 @dataclass
 class _Bounced:
-    state: list      # the next segment's [ray, flux, depth, specular, bent, run (, medium, channel)]
+    state: list      # the next segment's [ray, flux, depth, specular, bent, run]
+                     # (+ [medium, channel] in scenes with media)
     alive: object    # the path goes on
     rec: list        # the surface record of this hit, encoded; stored where ``keep``
     keep: object
