@@ -723,19 +723,6 @@ class PhotonMapper(mi.SamplingIntegrator):
         # After a delta chain, emission is L S+ D light, which the caustic map holds.
         count_emission = maps.get("caustic_map") is None
 
-        # Chain vertex d (walk depth) lies d + 1 segments past the gather hit.
-        def emitted(depth, si_d, beta, lanes, active):
-            if count_emission:
-                add_at(out, beta * si_d.emitter(scene).eval(si_d), lanes)
-
-        def smooth(depth, si_d, beta, lanes, medium_d):
-            flags_d = si_d.bsdf().flags()
-            limit = None if left is None else left - (depth + 1)
-            add_at(out, beta * self.gather_estimate(maps, si_d, flags_d, True, limit), lanes)
-
-        def in_medium(depth, value, lanes):
-            add_at(out, value, lanes)
-
         g = lambda x: dr.gather(type(x), x, idx)
         if self.chain_loops():
             def smooth_vertex(stage, si_d, beta, lanes):
@@ -745,13 +732,25 @@ class PhotonMapper(mi.SamplingIntegrator):
             delta_chain_stages(scene, g(next_ray), g(w), idx, rng.take(idx), chain, False,
                                (lambda e, lanes: add_at(out, e, lanes)) if count_emission
                                else None, smooth_vertex)
-            dr.eval(out)
-            return out
-        self.walk_delta_chain(scene, g(next_ray), g(w), idx, rng.take(idx), emitted, smooth,
-                              max_depth=chain, medium=g(medium) if self._media else None,
-                              on_volume=in_medium, maps=maps,
-                              volume_limit=None if left is None else
-                              (lambda depth: left - (depth + 1)))
+        else:
+            # Chain vertex d (walk depth) lies d + 1 segments past the gather hit.
+            def emitted(depth, si_d, beta, lanes, active):
+                if count_emission:
+                    add_at(out, beta * si_d.emitter(scene).eval(si_d), lanes)
+
+            def smooth(depth, si_d, beta, lanes, medium_d):
+                flags_d = si_d.bsdf().flags()
+                limit = None if left is None else left - (depth + 1)
+                add_at(out, beta * self.gather_estimate(maps, si_d, flags_d, True, limit), lanes)
+
+            def in_medium(depth, value, lanes):
+                add_at(out, value, lanes)
+
+            self.walk_delta_chain(scene, g(next_ray), g(w), idx, rng.take(idx), emitted, smooth,
+                                  max_depth=chain, medium=g(medium) if self._media else None,
+                                  on_volume=in_medium, maps=maps,
+                                  volume_limit=None if left is None else
+                                  (lambda depth: left - (depth + 1)))
         dr.eval(out)
         return out
 
