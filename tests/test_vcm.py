@@ -353,7 +353,8 @@ def test_vertex_records_round_trip():
         verts.records.allocate(2 * n)
         rec = {**LightVertices.record(si, si.bsdf(), partials),
                "beta": mi.Spectrum(si.uv.x, 2.0, si.t), "dvcm": si.t * 3, "dvc": si.uv.y,
-               "dvm": -si.t, "depth": dr.arange(mi.UInt32, n) + 7}
+               "dvm": -si.t, "depth": dr.arange(mi.UInt32, n) + 7,
+               "path": dr.arange(mi.UInt32, n) * 977 + 5, "rank": dr.arange(mi.UInt32, n) % 9}
         slot = dr.arange(mi.UInt32, n) * 2 + 1          # every other record
         verts.records.store(rec, slot, True)
         verts.records.count = 2 * n
@@ -376,6 +377,45 @@ def test_vertex_records_round_trip():
         again = verts.select((n - 1) - i, names).load(names, (n - 1) - i)
         for k in names:
             assert np.array_equal(as_np(again[k]), as_np(rec[k])), k
+
+
+@pytest.mark.parametrize("subset", [False, True])
+def test_selection_by_scatter_is_the_selection_by_gather(subset):
+    """Merging's selection writes each stored record where the grid's order puts it
+    (Records.place, through the vertices' ranks); it is the selection that gathers them
+    through slot_of, word for word: of every vertex, and of a subset (media scenes select
+    the surface vertices apart from the medium ones)."""
+    import drjit as dr
+    from pmint.integrators.vcm import LightVertices
+    n = 1000
+    rng = np.random.default_rng(7)
+    slot_of = rng.permutation(n).astype(np.uint32)         # vertex i is stored at slot_of[i]
+    rank = np.empty(n, np.uint32)
+    rank[slot_of] = np.arange(n, dtype=np.uint32)
+    verts = LightVertices()
+    verts.records.allocate(n)
+    vals = {"p": mi.Point3f(*[mi.Float(rng.normal(size=n)) for _ in range(3)]),
+            "beta": mi.Spectrum(*[mi.Float(rng.random(n)) for _ in range(3)]),
+            "dvcm": mi.Float(rng.random(n)), "depth": mi.UInt32(rng.integers(0, 9, n)),
+            "path": mi.UInt32(np.arange(n)), "rank": mi.UInt32(rank)}
+    rec = {k: dr.zeros(tp, n) for k, tp in verts.records.fields.items()}
+    rec.update(vals)
+    verts.records.store(rec, dr.arange(mi.UInt32, n), True)
+    verts.records.count = n
+    verts.slot_of = mi.UInt32(slot_of)
+    keep = rng.permutation(n)[:n // 3] if subset else rng.permutation(n)
+    order = mi.UInt32(keep.astype(np.uint32))
+    names = ("wi", "n", "p", "beta", "dvcm", "dvm", "depth")
+    by_gather = verts.select(order, names)
+    verts.rank = mi.UInt32(rank)
+    by_scatter = verts.select(order, names)
+    assert by_scatter.stride == by_gather.stride == 16 and len(by_scatter) == len(keep)
+    assert np.array_equal(np.array(by_scatter.data).view(np.uint32),
+                          np.array(by_gather.data).view(np.uint32))
+    back = by_scatter.load(("p", "depth"), dr.arange(mi.UInt32, len(keep)))
+    src = slot_of[keep]
+    assert np.array_equal(np.array(back["depth"]), np.array(vals["depth"])[src])
+    assert np.array_equal(np.array(back["p"]), np.array(vals["p"])[:, src])
 
 
 @pytest.mark.parametrize("mode, max_depth", [("vcm", 12), ("bpt", 12), ("vcm", 4)])

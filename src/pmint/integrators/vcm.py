@@ -96,6 +96,7 @@ LAYERS = ("light_tracing", "connection", "merging", "unidirectional", "volume_me
 # Emitter kinds of the emitter table.
 _AREA, _ENV, _DELTA_POS, _DELTA_DIR = 0, 1, 2, 3
 _NO_PIXEL = 0xFFFFFFFF
+_NO_RECORD = 0xFFFFFFFF
 #: In scenes with glossy or diffuse transmission lobes, bit 31 of a light vertex's ``depth``
 #: field says its BSDF has such a lobe (merging then keeps it to its own shape, _merge).
 _TRANS_BIT = 0x80000000
@@ -252,16 +253,40 @@ class Records:
             out[name] = _from_floats(comps, tp)
         return out
 
+    def _cut(self, names):
+        """The records of the fields up to the last packet holding one of ``names`` (default:
+        all fields), without data, and their packets per record."""
+        names = tuple(self.fields) if names is None else tuple(names)
+        p = max((self.offset[k] + _n_floats(self.fields[k]) + 3) // 4 for k in names)
+        out = Records({k: tp for k, tp in self.fields.items()
+                       if self.offset[k] + _n_floats(tp) <= 4 * p})
+        return out, p
+
+    def place(self, dest, n: int, names=None) -> "Records":
+        """``n`` records: record ``s`` of these at ``dest[s]`` (nowhere where ``dest[s]`` is
+        _NO_RECORD), cut as :meth:`select` cuts. The inverse of select's gathers: one kernel
+        that reads the packets in storage order and scatters them, measured 2.5-3.5x
+        faster than gathering them in the new order (236 K records, /tmp micro-benchmark;
+        random reads stall, random writes do not)."""
+        out, p = self._cut(names)
+        q = self.stride // 4
+        k = dr.arange(mi.UInt32, self.count * p)
+        s, c = k // p, k % p
+        d = dr.gather(mi.UInt32, dest, s)
+        out.data = dr.empty(mi.Float, n * out.stride)
+        dr.scatter(out.data, dr.gather(mi.Vector4f, self.data, s * q + c), d * p + c,
+                   d != _NO_RECORD)
+        out.count = n
+        dr.eval(out.data)
+        return out
+
     def select(self, order, names=None) -> "Records":
         """Records ``order[i]`` at ``i`` (``dr.width(order)`` of them), cut after the last
         packet holding a field of ``names`` (default: all fields): one kernel of packet
         gathers and one packet scatter (a scatter per packet into one array took a kernel
         each)."""
-        names = tuple(self.fields) if names is None else tuple(names)
+        out, p = self._cut(names)
         q = self.stride // 4
-        p = max((self.offset[k] + _n_floats(self.fields[k]) + 3) // 4 for k in names)
-        out = Records({k: tp for k, tp in self.fields.items()
-                       if self.offset[k] + _n_floats(tp) <= 4 * p})
         n = dr.width(order)
         k = dr.arange(mi.UInt32, n * p)
         src = dr.gather(mi.UInt32, order, k // p) * q + k % p
@@ -324,11 +349,20 @@ class LightVertices:
             # The medium of a medium vertex (of a surface vertex: the ray's side) and its
             # MIS factor σ_t (vcm_media.py); depth's VOL_BIT marks medium vertices.
             t["medium"], t["sig"] = mi.MediumPtr, mi.Float
+        # The vertex's light path and its rank on it, read once after the light pass to put
+        # the vertices in (path, depth) order: in RGB without media they fill the record's
+        # last packet, written anyway (two arrays of their own measured 4 ms of the 74 ms
+        # light kernel, Cornell box at 256²; /tmp A/B).
+        t["path"], t["rank"] = mi.UInt32, mi.UInt32
         self.media = media
         self.records = Records(t)
         self.partials = partials
         #: Where vertex i (in (path, depth) order) is stored; None: at i.
         self.slot_of = None
+        #: Merging's build (the light pass, with slot_of): the (path, depth) index of the
+        #: vertex stored at each slot, and the positions (media: and depths) of the vertices
+        #: in (path, depth) order, scattered there by the kernel that finds slot_of.
+        self.rank = self.positions = self.depths = None
 
     def __len__(self):
         return len(self.records)
@@ -350,7 +384,15 @@ class LightVertices:
         return self.records.load(names, idx, active)
 
     def select(self, order, names) -> Records:
-        """The fields ``names`` of vertices ``order[i]`` as records ``i``."""
+        """The fields ``names`` of vertices ``order[i]`` as records ``i`` (with ``rank``:
+        :meth:`Records.place`, each record written where it goes)."""
+        if self.rank is not None:
+            n = dr.width(order)
+            where = dr.full(mi.UInt32, _NO_RECORD, len(self))
+            dr.scatter(where, dr.arange(mi.UInt32, n), order)
+            dest = dr.gather(mi.UInt32, where, self.rank)
+            dr.eval(dest)
+            return self.records.place(dest, n, names)
         if self.slot_of is not None:
             order = dr.gather(mi.UInt32, self.slot_of, order)
         return self.records.select(order, names)
@@ -715,7 +757,7 @@ class VCM(mi.SamplingIntegrator):
             if self._table_size is None:
                 self._table_size = max(2 * len(verts), 1024)
             all_verts = dr.arange(mi.UInt32, len(verts))
-            rec = verts.load(("p", "depth") if self._media else ("p",), all_verts)
+            rec = {"p": verts.positions, "depth": verts.depths}
             surf = all_verts
             if self._media:
                 # Surface and medium vertices merge apart (a disk and a ball): a grid each.
@@ -740,6 +782,8 @@ class VCM(mi.SamplingIntegrator):
                     (("shape",) if self._transmission else ())
                 order = dr.gather(mi.UInt32, surf, grid.order) if self._media else grid.order
                 self._sorted = verts.select(order, merge_fields)
+            # (the eye pass reads the records through slot_of only)
+            verts.rank = verts.positions = verts.depths = rec = None
         # (in lt mode too: its eye paths see the emitters directly)
         self._eye_pass(scene, film, seed_hash(seed, it, _KEY_EYE), it, seed, verts, grid, layers)
         counts["light_vertices"] += len(verts)
@@ -879,7 +923,6 @@ class VCM(mi.SamplingIntegrator):
         if store:
             buf = LightVertices(self._partials, bool(media))
             buf.records.allocate(cap)
-            path_of, rank_of = dr.empty(mi.UInt32, cap), dr.empty(mi.UInt32, cap)
             splats = dr.empty(mi.Float, 4 * cap)    # light tracing: value, pixel
         cap_op = dr.opaque(mi.UInt32, cap)
         if media:
@@ -919,7 +962,7 @@ class VCM(mi.SamplingIntegrator):
                 if self._transmission:
                     depth_rec = dr.select(_smooth_transmissive(bsdf), depth | _TRANS_BIT, depth)
                 rec = {**LightVertices.record(si, bsdf, self._partials), "beta": beta, "dvcm": dvcm,
-                       "dvc": dvc, "dvm": dvm, "depth": depth_rec}
+                       "dvc": dvc, "dvm": dvm, "depth": depth_rec, "path": pid, "rank": n_path}
                 if media:
                     wi = -ray_in.d
                     fr = mi.Frame3f(wi)
@@ -932,8 +975,6 @@ class VCM(mi.SamplingIntegrator):
                         "depth": dr.select(vol, depth_rec | VM.VOL_BIT, depth_rec),
                         "medium": medium, "sig": v.sig})
                 buf.records.store(rec, slot, ok)
-                dr.scatter(path_of, pid, slot, ok)
-                dr.scatter(rank_of, n_path, slot, ok)
                 n_path = dr.select(ok, n_path + 1, n_path)
             go = valid & (depth < max_d)
             sampled = None
@@ -1016,8 +1057,8 @@ class VCM(mi.SamplingIntegrator):
         # between the kernels cost more than the tail.)
         out = while_active(state, body, labels, "pmint.vcm.light_path")
         capped, stored_per_path = out[2], out[9]
-        dr.eval(light_img, counter, capped, *((buf.records.data, path_of, rank_of,
-                                               stored_per_path, splats) if store else ()))
+        dr.eval(light_img, counter, capped, *((buf.records.data, stored_per_path, splats)
+                                              if store else ()))
         n_capped = dr.count(capped)
         n_stored = int(counter[0])
         if store and do_lt and 0 < n_stored <= cap:
@@ -1033,14 +1074,26 @@ class VCM(mi.SamplingIntegrator):
         # (moving them measured 0.15 path samples), found through slot_of. The first
         # n_stored entries (an opaque count: it changes every iteration, and a literal would
         # compile new kernels).
+        # For merging, the same kernel puts the positions in that order for the grid (read in
+        # storage order, scattered: gathering them through slot_of, random reads, took 4 of
+        # the grid build's kernels 1-4 ms each on the Cornell box at 256², /tmp A/B).
         idx = dr.arange(mi.UInt32, n_stored)
         first = dr.prefix_sum(stored_per_path)
-        rank = dr.gather(mi.UInt32, first, dr.gather(mi.UInt32, path_of, idx)) + \
-            dr.gather(mi.UInt32, rank_of, idx)
+        merge = bool(self.c_vm)
+        pr = buf.records.load(("path", "rank") + (("p",) if merge else ()) +
+                              (("depth",) if merge and media else ()), idx)
+        rank = dr.gather(mi.UInt32, first, pr["path"]) + pr["rank"]
         buf.slot_of = dr.empty(mi.UInt32, n_stored)
         dr.scatter(buf.slot_of, idx, rank)
         buf.records.count = n_stored
-        dr.eval(buf.slot_of)
+        if merge:
+            buf.rank = rank
+            buf.positions = dr.empty(mi.Point3f, n_stored)
+            dr.scatter(buf.positions, pr["p"], rank)
+            if media:
+                buf.depths = dr.empty(mi.UInt32, n_stored)
+                dr.scatter(buf.depths, pr["depth"], rank)
+        dr.eval(buf.slot_of, buf.rank, buf.positions, buf.depths)
         return buf, n_stored, int(n_capped[0])
 
     def _arrive(self, scene, ray, active, med, pcg, coherent=False):
