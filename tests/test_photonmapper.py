@@ -378,3 +378,48 @@ def test_camera_stages_match_the_wavefront_walk(name):
     # and the image means, within 3 standard errors
     zs = (m1 - m2).sum(axis=1) / np.sqrt((v1 + v2).sum(axis=1))
     assert np.abs(zs).max() < 3.0, zs
+
+
+def test_limit_reach_is_the_smallest_photon_depth_limit_the_shading_uses(monkeypatch):
+    """limit_reach (below which no stored photon may be for max_depth to limit nothing) is
+    the smallest photon-depth limit any estimate of a limited camera pass asks for: the
+    deepest camera vertex's final-gather hit at the end of its longest delta chain
+    (max_specular_depth 2 on the glass/mirror box, where such chains occur)."""
+    from pmint.integrators.common import Film
+    from pmint.integrators.photonmapper import PhotonMapper
+    scene = load_scene("cornell-box-spheres", res=16)
+    pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000,
+                       "caustic_photons": 20_000, "max_depth": 30, "max_specular_depth": 2,
+                       "gather_lookup": "radius"})
+    maps = pm.build_maps(scene, 1)
+    pm._limited = True        # (here the photons are short enough for it to be off)
+    seen = []
+    estimate = PhotonMapper.estimate
+
+    def spy(self, maps, which, si, active=True, gather=False, photon_depth=None):
+        seen.append(photon_depth)
+        return estimate(self, maps, which, si, active, gather, photon_depth)
+    monkeypatch.setattr(PhotonMapper, "estimate", spy)
+    pm.camera_pass(scene, Film(scene.sensors()[0]), maps, 7, 0, 256)
+    assert None not in seen
+    assert min(seen) == pm.limit_reach() == 30 - 2 - 2 - 2
+
+
+def test_a_max_depth_no_photon_reaches_limits_nothing():
+    """max_depth 64 (the scenes' own) on the glass/mirror box: no stored photon is long
+    enough for any estimate's limit to leave it out, so the render is the unlimited one
+    (irradiance cache, symbolic loops) and says so; max_depth 12 still limits."""
+    scene = load_scene("cornell-box-spheres", res=16)
+    pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000,
+                       "caustic_photons": 20_000, "max_depth": 64})
+    maps = pm.build_maps(scene, 1)
+    assert not pm._limited and pm.chain_loops() and pm.segments_left(3) is None
+    assert maps["irradiance_cache"] is not None
+    assert "excludes no path" in pm.stats["left_out"]["depth_limits"]
+    deepest = max(int(np.array(maps[m].depth).max()) for m in ("global_map", "caustic_map"))
+    assert deepest <= pm.limit_reach() == 64 - 8 - 8 - 2
+    pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000,
+                       "caustic_photons": 20_000, "max_depth": 12})
+    maps = pm.build_maps(scene, 1)
+    assert pm._limited and not pm.chain_loops() and pm.segments_left(3) == 9
+    assert maps["irradiance_cache"] is None and "depth_limits" not in pm.stats["left_out"]

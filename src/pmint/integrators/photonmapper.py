@@ -149,7 +149,10 @@ class PhotonMapper(mi.SamplingIntegrator):
          ``path`` (2: direct light only); -1 is unlimited (Russian roulette ends photon
          paths, with a reported safety cap of 1024). A limit makes every estimate count
          only photons short enough, so final gathering then skips the irradiance cache,
-         which mixes all depths. (Default: -1)
+         which mixes all depths, and the camera pass walks a kernel per bounce. Where no
+         stored photon is that long (at most ``max_depth`` - 2 ``max_specular_depth`` - 2
+         segments: 46 at 64, which the project's scenes set), the limit leaves no path
+         out and the render is the unlimited one (:attr:`stats` ``left_out``). (Default: -1)
      * - rr_depth
        - |int|
        - Depth at which photon Russian roulette starts; 1 applies the seed's rule
@@ -239,6 +242,9 @@ class PhotonMapper(mi.SamplingIntegrator):
         #: Delta chains as symbolic loops where the scene allows (:meth:`chain_loops`);
         #: False: the wavefront walk everywhere (the tests compare the two).
         self._chain_loops = True
+        #: Whether max_depth limits the estimates of the maps last built (:meth:`build_maps`:
+        #: not where no stored photon is long enough for a limit to exclude it).
+        self._limited = self.max_depth != -1
 
     # ------------------------------------------------------------------ maps
     def build_maps(self, scene: mi.Scene, seed: int) -> dict:
@@ -334,9 +340,20 @@ class PhotonMapper(mi.SamplingIntegrator):
         elif maps["media"]:
             left_out["volume_map"] = ("volume_photons is 0" if self.volume_photons == 0 else
                                       "no emitter, or max_depth 1")
+        self._limited = self.max_depth != -1
+        if self._limited and not maps["media"]:
+            deepest = self._deepest_photon(maps)
+            reach = self.limit_reach()
+            if deepest <= reach:
+                # Every estimate's photon-depth limit is at least `reach`: none excludes a
+                # photon, and the camera side's walks are as long as unlimited ones.
+                self._limited = False
+                left_out["depth_limits"] = (
+                    f"max_depth {self.max_depth} excludes no path here: the longest stored "
+                    f"photon has {deepest} segments, every estimate may count {reach}")
         maps["irradiance_cache"] = None
         if maps.get("global_map") is not None and self.final_gather and \
-                self.gather_lookup == "precomputed" and self.max_depth == -1:
+                self.gather_lookup == "precomputed" and not self._limited:
             maps["irradiance_cache"] = precompute_irradiance(
                 maps["global_map"], maps["global_map_grid"], max(self.lookup_size // 4, 8),
                 maps["radius_global"], feat.smooth_area)
@@ -474,10 +491,11 @@ class PhotonMapper(mi.SamplingIntegrator):
 
     def chain_loops(self) -> bool:
         """Whether delta chains (the camera pass, the final-gather rays') walk as symbolic
-        loops (``delta_chain_stages``): in scenes without media or null components and with
-        an unlimited max_depth (the shading's photon-depth limits are per walk depth)."""
+        loops (``delta_chain_stages``): in scenes without media or null components and where
+        max_depth limits no estimate (:meth:`build_maps`; a limit's photon depths are per
+        walk depth)."""
         return self._chain_loops and not self._media and not self._lobes.null and \
-            self.max_depth == -1
+            not self._limited
 
     def walk_delta_chain(self, scene, ray, beta, lanes, rng, on_hit, on_smooth, si=None,
                          max_depth=None, medium=None, on_volume=None, maps=None,
@@ -536,6 +554,25 @@ class PhotonMapper(mi.SamplingIntegrator):
                               self._lobes.null, on_segment)
         return si, beta * w, medium
 
+    @staticmethod
+    def _deepest_photon(maps) -> int:
+        """Segments of the longest photon path stored in the surface maps."""
+        deepest = 0
+        for name in ("global_map", "caustic_map"):
+            pm = maps.get(name)
+            if pm is not None and len(pm):
+                deepest = max(deepest, int(dr.max(pm.depth)[0]))
+        return deepest
+
+    def limit_reach(self) -> int:
+        """The smallest photon-depth limit of any estimate under max_depth (the deepest
+        camera vertex, its final-gather hit, that hit's longest delta chain):
+        ``max_depth - W - max_specular_depth - 2``, W the camera walk's depth. A pass
+        whose photons are all at most this long is the unlimited one: every estimate
+        counts every photon, and the walks (W, and the gather's chains) are as long as
+        unlimited ones (W = max_specular_depth <= max_depth - 1 then)."""
+        return self.max_depth - self.camera_walk_depth() - self.max_specular_depth - 2
+
     def camera_walk_depth(self) -> int:
         """Delta bounces a camera path follows: max_specular_depth, and no more than
         max_depth allows (a non-delta vertex needs one segment left for its light)."""
@@ -545,7 +582,7 @@ class PhotonMapper(mi.SamplingIntegrator):
     def segments_left(self, segments: int):
         """Segments a light path may still have at a vertex ``segments`` from the camera
         (None: unlimited)."""
-        return None if self.max_depth == -1 else self.max_depth - segments
+        return self.max_depth - segments if self._limited else None
 
     def estimate(self, maps, which, si, active=True, gather=False, photon_depth=None):
         """Radiance estimate of map ``which`` ('global' or 'caustic') at si (f_r,D part).
