@@ -4,7 +4,8 @@
     .venv/bin/python tools/make_equal_time_table.py --seconds 20 --res 64 --scenes cornell-box,pool
 
 Every bundled surface scene with a reference (``reference_renders/``; scenes with media are
-left out: ``vcm`` and ``bdpt`` refuse them, notebooks/media.ipynb compares those) is rendered
+left out: Mitsuba's ``path`` ignores media, notebooks/media.ipynb compares those against
+``volpath``) is rendered
 by each integrator for the same wall time with :func:`pmint.compare.compare` (kernels warmed
 up first and compile time subtracted; ``path``'s and ``photonmapper``'s spp calibrated by
 short timed renders, the progressive ones stopping on their ``timeout``). All of them run
@@ -48,7 +49,8 @@ def surface_scenes(mi, names, integrators) -> dict:
             continue
         sc = mi.load_file(str(scenes.path(name)), res="16", integrator="path")
         if scene_media(sc):
-            print(f"{name}: has participating media, left out (vcm and bdpt refuse them)")
+            print(f"{name}: has participating media, left out (Mitsuba's `path` ignores "
+                  "them; notebooks/media.ipynb compares against `volpath`)")
             continue
         out[name] = {}
         for n in integrators:
