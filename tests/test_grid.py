@@ -26,6 +26,7 @@ import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+import pmint.search.grid as grid_module  # noqa: E402
 from pmint.search.grid import KNN_LIST, HashGrid  # noqa: E402
 
 U = 2.0 ** -24
@@ -290,6 +291,69 @@ def test_offsets_and_order_are_a_counting_sort():
         a, b = off[h], off[h + 1]
         assert np.all(slots[a:b] == h)
         assert np.all(np.diff(order[a:b]) > 0)
+
+
+@pytest.mark.parametrize("digit", [None, 3])
+def test_slot_sort_is_a_stable_argsort(digit, monkeypatch):
+    """The build's radix sort over the bits below a bound (grid._argsort_below) gives numpy's
+    stable argsort: one pass, two, three (bound 2^32), and with 3-bit digits many passes."""
+    if digit is not None:
+        monkeypatch.setitem(grid_module._DIGIT_BITS, dr.JitBackend.LLVM, digit)
+    rng = np.random.default_rng(21)
+    for bound in (1, 2, 1000, 4096, 4097, 2 ** 19, 2 ** 24 + 1, 2 ** 32):
+        for n in (0, 1, 2, 3000):
+            # Few distinct values: long runs of ties, whose order the sort must keep.
+            vals = rng.integers(0, bound, max(1, n // 8), dtype=np.uint64)
+            keys = vals[rng.integers(0, len(vals), n)].astype(np.uint32)
+            keys[: min(n, 2)] = bound - 1       # the largest key
+            perm = grid_module._argsort_below(mi.UInt32(keys), bound).numpy()
+            np.testing.assert_array_equal(perm, np.argsort(keys, kind="stable"),
+                                          err_msg=f"bound {bound}, n {n}")
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_packet_and_coordinate_gathers_build_the_same_grid(masked, monkeypatch):
+    """Grids up to _PACKET_POINTS read their sorted points through packets, larger ones
+    coordinate by coordinate: the same points, order and offsets (with a mask: the order
+    rides in the packets' fourth word)."""
+    rng = np.random.default_rng(23)
+    P = clustered(rng, 3000)
+    P[::7, 1] = np.nan                                   # compressed out, as a mask would
+    mask = mi.Bool(rng.random(len(P)) < 0.6) if masked else None
+
+    def build():
+        g = HashGrid(point3f(P), 0.05, table_size=512, active=mask)
+        return (g.order.numpy(), g.cell_offsets.numpy(),
+                np.stack([c.numpy() for c in (g.points.x, g.points.y, g.points.z)], 1))
+    packets = build()
+    monkeypatch.setattr(grid_module, "_PACKET_POINTS", 0)
+    coords = build()
+    for a, b in zip(packets, coords):
+        np.testing.assert_array_equal(a, b)
+    keep = np.isfinite(P[:, 1]) & (mask.numpy() if masked else True)
+    np.testing.assert_array_equal(np.sort(packets[0]), np.flatnonzero(keep))
+    np.testing.assert_array_equal(packets[2], P[packets[0]])
+
+
+def test_slot_sorts_of_other_table_sizes_share_kernels():
+    rng = np.random.default_rng(22)
+    def keys(bound):
+        # Copied into Dr.Jit's memory, of one size: the alignment Dr.Jit finds for an
+        # input (numpy's memory: any) is part of the kernel.
+        a = mi.UInt32(rng.integers(0, bound, 4096).astype(np.uint32))
+        k = dr.gather(mi.UInt32, a, dr.arange(mi.UInt32, 4096))
+        dr.eval(k)
+        return k
+    small, large = keys(2 ** 13), keys(2 ** 20)
+    with dr.scoped_set_flag(dr.JitFlag.KernelHistory):
+        dr.kernel_history_clear()
+        dr.eval(grid_module._argsort_below(small, 2 ** 13))      # two passes of 7 and 6 bits
+        first = {h["hash"] for h in dr.kernel_history([dr.KernelType.JIT])}
+        dr.kernel_history_clear()
+        dr.eval(grid_module._argsort_below(large, 2 ** 20))      # two of 10 bits
+        hist = dr.kernel_history([dr.KernelType.JIT])
+    assert first and hist
+    assert not [h for h in hist if h["hash"] not in first]
 
 
 @pytest.mark.parametrize("name", ["uniform", "clustered", "duplicates", "plane", "offset"])

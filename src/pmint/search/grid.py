@@ -12,8 +12,9 @@ Build (sort by slot, count per slot, exclusive prefix sum)
     ``[cell_offsets[h], cell_offsets[h + 1])`` of the sorted arrays; the offsets are the
     exclusive prefix sum of the per-slot counts.
 
-    SmallVCM places points with one counting-sort scatter; here the sort is ``dr.argsort``,
-    Dr.Jit's stable LSD radix sort (itself a few counting-sort passes). An atomic placement
+    SmallVCM places points with one counting-sort scatter; here the sort is a stable LSD
+    radix sort over the slot's bits only (``_argsort_below``: the counting-sort passes of
+    ``dr.argsort``, two instead of its three for tables up to 2^24 slots). An atomic placement
     (``scatter_inc``) orders the points of a slot by thread scheduling, so float sums over a
     cell would change from run to run; the radix sort is deterministic, keeps increasing
     point index within a slot, and measured about 3x faster for 4 M points on LLVM. The grid
@@ -115,6 +116,75 @@ def _part1by2(v):
 
 def _next_pow2(v: int) -> int:
     return 1 << max(0, int(v) - 1).bit_length()
+
+
+#: Widest digit of :func:`_argsort_below`'s radix passes, per backend. On LLVM the number of
+#: passes is what costs: digits of 10 to 16 bits measured alike at equal passes, one 19-bit
+#: pass 3.4x slower than two of 10 and 9 bits; 12 keeps tables up to 2^24 slots at two. On
+#: CUDA, Dr.Jit's own 8 bits (its bucket counts live in shared memory).
+_DIGIT_BITS = {dr.JitBackend.LLVM: 12, dr.JitBackend.CUDA: 8}
+
+
+def _argsort_below(keys: mi.UInt32, bound: int) -> mi.UInt32:
+    """``dr.argsort(keys)`` for keys known to lie in ``[0, bound)``: the same permutation
+    (stable: equal keys keep increasing index), by LSD radix passes over only the
+    ``ceil(log2 bound)`` bits the keys use, in digits of even width.
+
+    ``dr.argsort`` sorts all 32 bits, three 11-bit passes on LLVM; a grid's slots
+    (``table_size`` <= 2^23 here) need two: 1.7-1.9x faster for 0.24-4 M keys (the hashed
+    slots of surface points, /tmp micro-benchmark on AVX-512). Each pass is
+    ``dr.detail.block_mkperm`` (the counting sort under ``dr.argsort``) on one digit of the
+    keys in the order so far."""
+    n = dr.width(keys)
+    bits = max(1, (int(bound) - 1).bit_length())
+    digit = _DIGIT_BITS.get(dr.backend_v(keys))
+    mkperm = getattr(getattr(dr, "detail", None), "block_mkperm", None)
+    if n <= 1 or digit is None or mkperm is None:
+        return dr.argsort(keys)
+    passes = -(-bits // digit)
+    widths = [bits // passes + (i < bits % passes) for i in range(passes)]
+    perm, shift = None, 0
+    for w in widths:
+        # (opaque shift and mask: tables of any size share the digit kernels)
+        d = (keys if perm is None else dr.gather(mi.UInt32, keys, perm)) >> \
+            dr.opaque(mi.UInt32, shift)
+        d = d & dr.opaque(mi.UInt32, (1 << w) - 1)
+        dr.eval(d, perm)   # (one kernel: this digit and the order so far)
+        p = mkperm(d, n, 1 << w)
+        perm = p if perm is None else dr.gather(mi.UInt32, perm, p)
+        shift += w
+    return perm
+
+
+#: Largest grid whose build reads its points in sorted order through 16-byte packets
+#: (:func:`_packet_gather`); larger ones gather the three coordinates apart. The packets'
+#: copy raised the peak of an SPPM pass by 12 bytes per photon record (of ~120;
+#: bench/bench_memory.py --what sppm_pass): below this size that is at most 64 MiB, above
+#: it the peak decides how large a pass fits in memory.
+_PACKET_POINTS = 1 << 22
+
+
+def _interleave(p: mi.Point3f, extra: mi.UInt32 | None = None) -> mi.Float:
+    """The points (and ``extra``, as the fourth word) as one 16-byte packet each, in their
+    order (one kernel of sequential writes), for :func:`_packet_gather`."""
+    n = dr.width(p)
+    w = mi.Float(0.0) if extra is None else dr.reinterpret_array(mi.Float, extra)
+    flat = dr.empty(mi.Float, 4 * n)
+    dr.scatter(flat, mi.Vector4f(p.x, p.y, p.z, w), dr.arange(mi.UInt32, n))
+    dr.eval(flat)
+    return flat
+
+
+def _packet_gather(flat: mi.Float, perm: mi.UInt32, extra: bool = False):
+    """``(p[perm], extra[perm] or None)`` of :func:`_interleave`'s packets: one packet
+    gather per lane, a single cache line, instead of three or four random 4-byte gathers:
+    2.7-4.5x faster for 0.25-4 M points in random order (/tmp micro-benchmark on
+    AVX-512)."""
+    q = dr.gather(mi.Vector4f, flat, perm)
+    out = mi.Point3f(q.x, q.y, q.z)
+    e = dr.reinterpret_array(mi.UInt32, q.w) if extra else None
+    dr.eval(out, e)
+    return out, e
 
 
 def _tree_map(f, tree):
@@ -294,16 +364,25 @@ class HashGrid:
         dr.eval(slot, self._dims)
 
         # ---------------------- Sort points by slot ----------------------
-        perm = dr.argsort(slot)  # stable: equal slots keep increasing original index
+        perm = _argsort_below(slot, T)  # stable: equal slots keep increasing original index
         del slot
         # The sorted points (12 bytes, three float arrays) and the order (4 bytes; with
         # index=False it goes to the caller, see release_order). Queries read the points
         # only, and the order only for points inside the radius: this measured 1.3-1.4x
         # faster than one 16-byte (position, index) record per point read by a packet
         # gather, for 4 bytes per point less.
-        self.points = dr.gather(mi.Point3f, pos, perm)
-        self.order = perm if n == n_in else dr.gather(mi.UInt32, idx, perm)
-        del perm, pos
+        if n <= _PACKET_POINTS:
+            # Through packets (16 bytes per point while it runs; the compressed copy of the
+            # positions is freed first).
+            flat = _interleave(pos, None if n == n_in else idx)
+            pos = idx = None
+            self.points, order = _packet_gather(flat, perm, extra=n < n_in)
+            del flat
+        else:
+            self.points = dr.gather(mi.Point3f, pos, perm)
+            order = None if n == n_in else dr.gather(mi.UInt32, idx, perm)
+        self.order = perm if n == n_in else order
+        del perm, pos, order
         dr.eval(self.points, self.order)
 
         # ---------------------- Count per slot, exclusive prefix sum ----------------------
@@ -362,7 +441,7 @@ class HashGrid:
         u = dr.floor((p - self.origin) * self._inv_cs)
         u = dr.clip(u, 0.0, mi.Vector3f(self._dims) - 1.0)
         u = dr.select(dr.isfinite(u), u, 0.0)
-        return dr.argsort(self._hash(mi.Vector3i(u)))
+        return _argsort_below(self._hash(mi.Vector3i(u)), self.table_size)
 
     # ------------------------------------------------------------------ internals
 
