@@ -313,7 +313,7 @@ def test_slot_sort_is_a_stable_argsort(digit, monkeypatch):
 
 @pytest.mark.parametrize("masked", [False, True])
 def test_packet_and_coordinate_gathers_build_the_same_grid(masked, monkeypatch):
-    """Grids up to _PACKET_POINTS read their sorted points through packets, larger ones
+    """Grids up to PACKET_POINTS read their sorted points through packets, larger ones
     coordinate by coordinate: the same points, order and offsets (with a mask: the order
     rides in the packets' fourth word)."""
     rng = np.random.default_rng(23)
@@ -326,7 +326,7 @@ def test_packet_and_coordinate_gathers_build_the_same_grid(masked, monkeypatch):
         return (g.order.numpy(), g.cell_offsets.numpy(),
                 np.stack([c.numpy() for c in (g.points.x, g.points.y, g.points.z)], 1))
     packets = build()
-    monkeypatch.setattr(grid_module, "_PACKET_POINTS", 0)
+    monkeypatch.setattr(grid_module, "PACKET_POINTS", 0)
     coords = build()
     for a, b in zip(packets, coords):
         np.testing.assert_array_equal(a, b)
@@ -336,14 +336,13 @@ def test_packet_and_coordinate_gathers_build_the_same_grid(masked, monkeypatch):
 
 
 def test_slot_sorts_of_other_table_sizes_share_kernels():
-    rng = np.random.default_rng(22)
     def keys(bound):
-        # Copied into Dr.Jit's memory, of one size: the alignment Dr.Jit finds for an
-        # input (numpy's memory: any) is part of the kernel.
-        a = mi.UInt32(rng.integers(0, bound, 4096).astype(np.uint32))
-        k = dr.gather(mi.UInt32, a, dr.arange(mi.UInt32, 4096))
+        # Made by Dr.Jit, of one size: the alignment Dr.Jit finds for an input (an array
+        # over numpy's memory: any) is part of the kernel.
+        k = (dr.arange(mi.UInt32, 4096) * 2654435761) % bound
         dr.eval(k)
         return k
+
     small, large = keys(2 ** 13), keys(2 ** 20)
     with dr.scoped_set_flag(dr.JitFlag.KernelHistory):
         dr.kernel_history_clear()

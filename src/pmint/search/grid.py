@@ -71,7 +71,8 @@ from typing import Callable
 import drjit as dr
 import mitsuba as mi
 
-__all__ = ["HashGrid", "KNN_BINS", "KNN_LIST", "KNN_MAX_PASSES", "SCAN_HEAVY"]
+__all__ = ["HashGrid", "KNN_BINS", "KNN_LIST", "KNN_MAX_PASSES", "PACKET_POINTS", "SCAN_HEAVY",
+           "gather_interleaved", "interleave"]
 
 # Teschner et al., "Optimized Spatial Hashing for Collision Detection of Deformable Objects"
 # (2003); the primes of SmallVCM's HashGrid::GetCellIndex.
@@ -156,35 +157,47 @@ def _argsort_below(keys: mi.UInt32, bound: int) -> mi.UInt32:
     return perm
 
 
-#: Largest grid whose build reads its points in sorted order through 16-byte packets
-#: (:func:`_packet_gather`); larger ones gather the three coordinates apart. The packets'
-#: copy raised the peak of an SPPM pass by 12 bytes per photon record (of ~120;
+#: Most points whose per-point arrays are reordered through 16-byte packets
+#: (:func:`interleave`, :func:`gather_interleaved`: the grid's sorted points, photon records
+#: in grid order, the irradiance cache); more gather each array apart. The packets' copy
+#: raised the peak of an SPPM pass by 12 bytes per photon record (of ~120;
 #: bench/bench_memory.py --what sppm_pass): below this size that is at most 64 MiB, above
 #: it the peak decides how large a pass fits in memory.
-_PACKET_POINTS = 1 << 22
+PACKET_POINTS = 1 << 22
+
+def _is_word_array(x) -> bool:
+    """A flat Dr.Jit array of 32-bit floats or integers."""
+    return dr.is_jit_v(x) and dr.depth_v(x) == 1 and dr.type_v(x) in (
+        dr.VarType.Float32, dr.VarType.UInt32, dr.VarType.Int32)
 
 
-def _interleave(p: mi.Point3f, extra: mi.UInt32 | None = None) -> mi.Float:
-    """The points (and ``extra``, as the fourth word) as one 16-byte packet each, in their
-    order (one kernel of sequential writes), for :func:`_packet_gather`."""
-    n = dr.width(p)
-    w = mi.Float(0.0) if extra is None else dr.reinterpret_array(mi.Float, extra)
+def interleave(arrays) -> mi.Float:
+    """Up to four 32-bit arrays of one width (``mi.Float``, ``mi.UInt32``, ``mi.Int32``) as
+    one 16-byte packet per index, in their order (one kernel of sequential writes), to be
+    read in another order by :func:`gather_interleaved`."""
+    arrays = list(arrays)
+    if not 1 <= len(arrays) <= 4 or not all(_is_word_array(x) for x in arrays):
+        raise ValueError("interleave(): one to four mi.Float/UInt32/Int32 arrays, got "
+                         f"{[type(x).__name__ for x in arrays]}")
+    n = dr.width(arrays[0])
+    words = [x if type(x) is mi.Float else dr.reinterpret_array(mi.Float, x) for x in arrays]
+    words += [mi.Float(0.0)] * (4 - len(words))
     flat = dr.empty(mi.Float, 4 * n)
-    dr.scatter(flat, mi.Vector4f(p.x, p.y, p.z, w), dr.arange(mi.UInt32, n))
+    dr.scatter(flat, mi.Vector4f(*words), dr.arange(mi.UInt32, n))
     dr.eval(flat)
     return flat
 
 
-def _packet_gather(flat: mi.Float, perm: mi.UInt32, extra: bool = False):
-    """``(p[perm], extra[perm] or None)`` of :func:`_interleave`'s packets: one packet
-    gather per lane, a single cache line, instead of three or four random 4-byte gathers:
-    2.7-4.5x faster for 0.25-4 M points in random order (/tmp micro-benchmark on
-    AVX-512)."""
+def gather_interleaved(flat: mi.Float, perm: mi.UInt32, types) -> list:
+    """``[a[perm] for a in arrays]`` of :func:`interleave`'s packets (``types``: the arrays'
+    types): one packet gather per lane, a single cache line, instead of one random 4-byte
+    gather per array: the grid's points 2.7-4.5x faster for 0.25-4 M points in random order
+    (/tmp micro-benchmark on AVX-512)."""
     q = dr.gather(mi.Vector4f, flat, perm)
-    out = mi.Point3f(q.x, q.y, q.z)
-    e = dr.reinterpret_array(mi.UInt32, q.w) if extra else None
-    dr.eval(out, e)
-    return out, e
+    out = [q[i] if tp is mi.Float else dr.reinterpret_array(tp, q[i])
+           for i, tp in enumerate(types)]
+    dr.eval(*out)
+    return out
 
 
 def _tree_map(f, tree):
@@ -371,13 +384,16 @@ class HashGrid:
         # only, and the order only for points inside the radius: this measured 1.3-1.4x
         # faster than one 16-byte (position, index) record per point read by a packet
         # gather, for 4 bytes per point less.
-        if n <= _PACKET_POINTS:
+        if n <= PACKET_POINTS:
             # Through packets (16 bytes per point while it runs; the compressed copy of the
             # positions is freed first).
-            flat = _interleave(pos, None if n == n_in else idx)
-            pos = idx = None
-            self.points, order = _packet_gather(flat, perm, extra=n < n_in)
-            del flat
+            cols = [pos.x, pos.y, pos.z] + ([] if n == n_in else [idx])
+            flat = interleave(cols)
+            pos = idx = cols = None
+            out = gather_interleaved(flat, perm, [mi.Float] * 3 + ([] if n == n_in else [mi.UInt32]))
+            self.points = mi.Point3f(*out[:3])
+            order = out[3] if n < n_in else None
+            del flat, out
         else:
             self.points = dr.gather(mi.Point3f, pos, perm)
             order = None if n == n_in else dr.gather(mi.UInt32, idx, perm)
@@ -426,6 +442,15 @@ class HashGrid:
         """
         if self.order is None:
             raise ValueError("HashGrid.permute(): the order was released")
+        leaves = []
+        _tree_map(leaves.append, values)
+        if 1 < len(leaves) <= 4 and self.n_points <= PACKET_POINTS and \
+                all(_is_word_array(x) and dr.width(x) == dr.width(self.order)
+                    for x in leaves):
+            # Through packets (gather_interleaved): one random read per point, not per array.
+            it = iter(gather_interleaved(interleave(leaves), self.order,
+                                         [type(x) for x in leaves]))
+            return _tree_map(lambda v: next(it), values)
         return _tree_map(lambda v: dr.gather(type(v), v, self.order), values)
 
     def coherent_order(self, p: mi.Point3f) -> mi.UInt32:

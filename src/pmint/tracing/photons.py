@@ -33,6 +33,7 @@ import drjit as dr
 import mitsuba as mi
 
 from ..integrators.common import while_active
+from ..search.grid import PACKET_POINTS, gather_interleaved, interleave
 from ..util import concat
 from .emission import EmitterPowers, emitter_powers, sample_emission
 from .rays import spawn_ray
@@ -179,11 +180,24 @@ class PhotonMap:
         positions) in its order, sharing its sorted positions; releases the grid's order.
         The grid then passes queries' callbacks indices into the returned map.
 
-        Consumes this map: each of its arrays is released once its reordered copy exists, so
-        the peak is the map plus one array, not two maps."""
+        Consumes this map. Up to ``PACKET_POINTS`` records the three codes are read through
+        one 16-byte packet per record (search/grid.py's ``gather_interleaved``: one random
+        read instead of three; the packets are 16 bytes per record while it runs); past it
+        each array is released once its reordered copy exists, so the peak is the map plus
+        one array, not two maps."""
         self.position = None          # the grid holds the sorted positions
-        cols = []
-        for name in ("flux_code", "wi_code", "nd_code"):
+        names = ("flux_code", "wi_code", "nd_code")
+        if grid.n_points <= PACKET_POINTS:
+            types = [type(getattr(self, k)) for k in names]
+            flat = interleave([getattr(self, k) for k in names])
+            for k in names:
+                setattr(self, k, None)
+            cols = gather_interleaved(flat, grid.order, types)
+            del flat
+            names = ()
+        else:
+            cols = []
+        for name in names:
             x = getattr(self, name)
             y = dr.gather(type(x), x, grid.order)
             dr.eval(y)
