@@ -107,3 +107,31 @@ def test_record_is_24_bytes_in_rgb():
     arrays = (pm.position, pm.flux_code, pm.wi_code, pm.nd_code)
     nbytes = sum(np.array(a).nbytes for a in arrays)
     assert nbytes == 24 * len(pm)
+
+
+@pytest.mark.parametrize("variant", ["llvm_ad_rgb", "llvm_ad_mono"])
+def test_records_in_grid_order_through_packets_and_array_by_array(variant, monkeypatch):
+    """PhotonMap.in_grid_order: the packet path (up to PACKET_POINTS records) and the
+    array-by-array one give the same records, each at its grid position (mono: the flux code
+    is a float)."""
+    mi.set_variant(variant)
+    import pmint.tracing.photons as P
+    from pmint.search.grid import HashGrid
+    from pmint.tracing.photons import trace_photons
+    from conftest import closed_sphere
+    scene = mi.load_dict(closed_sphere())
+    out = []
+    for limit in (P.PACKET_POINTS, 0):
+        monkeypatch.setattr(P, "PACKET_POINTS", limit)
+        pm = trace_photons(scene, 3000, seed=2)
+        ref = [np.array(a) for a in (pm.flux_code, pm.wi_code, pm.nd_code)]
+        grid = HashGrid(pm.position, 0.1, index=False)
+        order = np.array(grid.order)
+        pm = pm.in_grid_order(grid)
+        got = [np.array(a) for a in (pm.flux_code, pm.wi_code, pm.nd_code)]
+        for g, r in zip(got, ref):
+            np.testing.assert_array_equal(g, r[order])
+        out.append(got)
+    for a, b in zip(*out):
+        np.testing.assert_array_equal(a, b)
+    del scene
