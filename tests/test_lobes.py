@@ -228,7 +228,24 @@ def test_lambertian_photon_sums_match_per_photon_evaluation():
     a, b = np.array(a), np.array(b)
     assert np.array_equal(np.array(ca), np.array(cb)) and a.max() > 0
     np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-7 * a.max())
+    assert not scene_lobes(scene).smooth_lambertian           # the rough plastic
+    # Lambertian or delta-only BSDFs (glass, mirror): no per-photon evaluation at all.
+    d["large-box"]["bsdf"] = {"type": "dielectric"}
+    d["small-box"]["bsdf"] = {"type": "conductor"}
+    scene = mi.load_dict(d)
+    assert scene_lobes(scene).smooth_lambertian
+    pm = trace_photons(scene, 50_000, seed=4)
+    grid = HashGrid(pm.position, 0.1)
+    si = scene.ray_intersect(ray)
+    ok = si.is_valid()           # (glass and mirror hits too: they sum nothing either way)
+    a, ca = photon_radiance(pm, grid, si, si.bsdf(), 0.1, active=ok, lambertian=False)
+    b, cb = photon_radiance(pm, grid, si, si.bsdf(), 0.1, active=ok, lambertian=True,
+                            only_lambertian=True)
+    a, b = np.array(a), np.array(b)
+    assert np.array_equal(np.array(ca), np.array(cb)) and a.max() > 0
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-7 * a.max())
     d["white"] = {"type": "normalmap", "id": "white", "bsdf": {"type": "diffuse"},
                   "normalmap": {"type": "bitmap", "raw": True, "bitmap": mi.Bitmap(
                       np.full((2, 2, 3), [0.6, 0.5, 0.9], dtype=np.float32))}}
-    assert not scene_lobes(mi.load_dict(d)).lambertian
+    lobes = scene_lobes(mi.load_dict(d))
+    assert not lobes.lambertian and not lobes.smooth_lambertian

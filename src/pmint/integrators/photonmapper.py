@@ -612,7 +612,8 @@ class PhotonMapper(mi.SamplingIntegrator):
                             r_max, self.min_photons, self.kernel, active,
                             r_guess=maps[which + "_map_guess"], max_depth=photon_depth,
                             transmission=maps["lobes"].smooth_transmission,
-                            lambertian=maps["lobes"].lambertian)
+                            lambertian=maps["lobes"].lambertian,
+                            only_lambertian=maps["lobes"].smooth_lambertian)
         return L
 
     def gather_estimate(self, maps, si, flags, active, photon_depth=None):

@@ -304,7 +304,8 @@ def direct_at(scene, vp: VisiblePoints, seed: int, max_depth: int,
 
 
 def gather_photons(photons, grid: HashGrid | None, vp: VisiblePoints, radius,
-                   max_depth: int, transmission: bool = False, lambertian: bool = False):
+                   max_depth: int, transmission: bool = False, lambertian: bool = False,
+                   only_lambertian: bool = False):
     """(Φ, M) at the visible points: Φ = β Σ f_r Φ_p over the photons within ``radius``
     (per-pixel mi.Float or one opaque value), M their number.
 
@@ -313,14 +314,15 @@ def gather_photons(photons, grid: HashGrid | None, vp: VisiblePoints, radius,
     within ``max_depth`` segments: a photon of depth d at a visible point d_c segments from
     the camera makes a path of d_c + d segments (Mitsuba's max_depth). ``transmission``:
     the scene has glossy or diffuse transmission lobes; ``lambertian``: its diffuse-only
-    BSDFs are Lambertian (both: estimators.photon_term).
+    BSDFs are Lambertian; ``only_lambertian``: its BSDFs are Lambertian or delta-only (all
+    three: estimators.photon_term).
     """
     n = dr.width(vp.found)
     if grid is None or grid.n_points == 0:
         return dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
     si = vp.si
     limit = None if max_depth == -1 else dr.opaque(mi.UInt32, max_depth) - vp.depth
-    term = photon_term(photons, si, si.bsdf(), limit, transmission, lambertian)
+    term = photon_term(photons, si, si.bsdf(), limit, transmission, lambertian, only_lambertian)
     query = vp.on_surface
 
     def contribution(j, d2, mask, x):
@@ -654,7 +656,8 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
         surface = self._gather(pm, vp, mean_r, "surface", counts,
                                lambda p, g: gather_photons(p, g, vp, radius, self.max_depth,
                                                            self._lobes.smooth_transmission,
-                                                           self._lobes.lambertian))
+                                                           self._lobes.lambertian,
+                                                           self._lobes.smooth_lambertian))
         return surface, vol
 
     def _gather(self, pm, vp, mean_r, kind: str, counts, gather):

@@ -45,6 +45,9 @@ class SceneLobes:
     #: then says per lane that f_r does not depend on the directions: photon sums take it
     #: out of the sum, estimators.photon_term)
     lambertian: bool = False
+    #: every BSDF with a non-delta lobe is Lambertian (the others are delta-only: glass,
+    #: mirrors): photon sums then need no BSDF evaluation per photon at all
+    smooth_lambertian: bool = False
 
 
 def diffuse_only(flags) -> mi.Bool:
@@ -65,7 +68,7 @@ def _lambertian(bsdf) -> bool:
 def scene_lobes(scene: mi.Scene) -> SceneLobes:
     """The lobes of every BSDF the scene renders (instances' shape groups included)."""
     trans = null = False
-    lambertian = True
+    lambertian = smooth_lambertian = True
     for shape, _, _ in scene_shapes(scene):
         bsdf = shape.bsdf()
         if bsdf is None:
@@ -74,9 +77,12 @@ def scene_lobes(scene: mi.Scene) -> SceneLobes:
             f = int(bsdf.flags(c))
             trans |= bool(f & SMOOTH_TRANSMISSION)
             null |= bool(f & int(mi.BSDFFlags.Null))
-        if int(bsdf.flags()) & LOBE_BITS == int(mi.BSDFFlags.DiffuseReflection):
+        lobes = int(bsdf.flags()) & LOBE_BITS
+        if lobes == int(mi.BSDFFlags.DiffuseReflection):
             lambertian &= _lambertian(bsdf)
-    return SceneLobes(trans, null, lambertian)
+        elif lobes & int(mi.BSDFFlags.Smooth):
+            smooth_lambertian = False     # a non-delta lobe that is not Lambertian diffuse
+    return SceneLobes(trans, null, lambertian, lambertian and smooth_lambertian)
 
 
 def has_smooth_transmission(flags) -> mi.Bool:
