@@ -238,6 +238,43 @@ def test_emission_samples_only_change_the_emission():
         mi.load_dict({**base, "emission_samples": 0})
 
 
+def test_same_seed_gives_the_same_image():
+    """Renders at one seed are bit-identical. The (K - 1) spp emission-only rays per pixel
+    were splatted lane by lane: atomic adds into one pixel from two threads, in an order
+    that changed from run to run (before the fix 13 of 15 renders like these differed,
+    by 3.8e-6, and this test failed in 5 of 5 runs; Film.put now sums a pixel's samples
+    first under a box filter). A race: on a one-core machine it would pass either way."""
+    scene = load_scene("cornell-box-spheres", res=64)
+    it = mi.load_dict({"type": "photonmapper", "global_photons": 50_000,
+                       "caustic_photons": 20_000, "emission_samples": 2})
+    first = np.array(mi.render(scene, integrator=it, spp=8, seed=3))
+    for _ in range(10):
+        assert np.array_equal(np.array(mi.render(scene, integrator=it, spp=8, seed=3)), first)
+
+
+@pytest.mark.parametrize("rfilter", ["box", "gaussian"])
+def test_film_put_of_runs_per_pixel_is_the_lane_by_lane_splat(rfilter):
+    """Film.put(per_pixel=n) (a pixel's n samples summed, then one splat: box filter) gives
+    the image of splatting every lane, weights included; other filters splat every lane."""
+    from pmint.integrators.common import Film
+    sensor = mi.load_dict({"type": "perspective",
+                           "film": {"type": "hdrfilm", "width": 6, "height": 4,
+                                    "rfilter": {"type": rfilter}}})
+    film = Film(sensor)
+    _, _, _, pos = film.camera_rays(0, 1, 5)
+    n = dr.width(pos.x)
+    value = mi.Spectrum(mi.Float(np.linspace(0.1, 3.0, n, dtype=np.float32)),
+                        mi.Float(np.linspace(2.0, 0.5, n, dtype=np.float32)), 0.25)
+    out = []
+    for per_pixel in (1, 5):
+        block = film.new_block()
+        film.put(block, pos, value, per_pixel=per_pixel)
+        film.put(block, pos, value * 0.5, weight=0.0, per_pixel=per_pixel)
+        out.append(np.array(block.tensor()))
+    assert np.allclose(out[0], out[1], rtol=1e-6, atol=1e-6)
+    assert out[0][..., -1].min() > 0
+
+
 
 @pytest.mark.parametrize("sampler", ["stratified", "ldsampler", "multijitter"])
 def test_passes_of_any_sample_count_with_a_sampler_that_rounds_counts(sampler):

@@ -81,19 +81,57 @@ class Film:
         self.film.prepare([])
         return self.film.create_block()
 
-    def put(self, block, pos, value, weight: float = 1.0):
+    def put(self, block, pos, value, weight: float = 1.0, per_pixel: int = 1):
         """Splat camera-sample values into ``block`` (weight 1; 0 adds to the value channels
-        only, for extra samples of one term of a pixel's estimate)."""
+        only, for extra samples of one term of a pixel's estimate). ``per_pixel``: the lanes
+        come in runs of that many samples of one pixel (:meth:`camera_rays`' order).
+
+        With a box filter every sample splats at its pixel, so a pixel's run is summed first
+        (:func:`sum_runs`) and written by one lane: the same sum in a fixed order. Several
+        lanes of one pixel in one splat are atomic adds whose order depends on which thread
+        ran which part of the kernel, and a run split across two of them made the
+        photonmapper's emission samples ((K - 1) spp per pixel) differ from run to run at a
+        fixed seed (3.8e-6 of pixel values in 13 of 15 renders at 64² 8 spp, 2 threads).
+        Other filters splat each sample at its own position (Mitsuba's order-dependent sums).
+        """
         rgb = _to_rgb(value)
         channels = [rgb.x, rgb.y, rgb.z]
-        if mi.has_flag(self.film.flags(), mi.FilmFlags.Alpha):
-            channels.append(mi.Float(weight))
-        channels.append(mi.Float(weight))
+        if per_pixel > 1 and self.film.rfilter().is_box_filter():
+            lanes = dr.width(pos.x)
+            channels, first = sum_runs(channels, lanes, per_pixel)
+            pos = dr.gather(type(pos), pos, first)
+            # (opaque: the weight, per_pixel x weight, is not baked into the kernel)
+            w = dr.opaque(mi.Float, weight * per_pixel)
+        else:
+            w = mi.Float(weight)
+        channels += [w, w] if mi.has_flag(self.film.flags(), mi.FilmFlags.Alpha) else [w]
         block.put(pos, channels)
 
     def develop(self, block):
         self.film.put_block(block)
         return self.film.develop()
+
+
+def sum_runs(arrays, lanes: int, run: int):
+    """Sums of consecutive runs of ``run`` lanes of each of ``arrays`` (``lanes`` wide; a
+    one-lane array counts as that value on every lane), each run added in lane order, and
+    the first lane of each run: (sums, first). One symbolic loop over an opaque ``run``,
+    unlike ``dr.block_sum``, whose kernel has the run length in it (one kernel per spp)."""
+    n = lanes // run
+    count = dr.opaque(mi.UInt32, run)
+    first = dr.arange(mi.UInt32, n) * count
+    state = (mi.UInt32(0), dr.full(mi.Bool, True, n)) + tuple(dr.zeros(mi.Float, n) for _ in arrays)
+
+    def body(j, active, *acc):
+        at = first + j
+        acc = tuple(a + (x if dr.width(x) == 1 else dr.gather(mi.Float, x, at))
+                    for a, x in zip(acc, arrays))
+        j = j + 1
+        return (j, j < count) + acc
+
+    labels = ("j", "active") + tuple(f"sum{i}" for i in range(len(arrays)))
+    _, _, *sums = while_active(state, body, labels, "pmint runs per pixel")
+    return list(sums), first
 
 
 def _to_rgb(value):

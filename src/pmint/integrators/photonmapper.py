@@ -388,8 +388,9 @@ class PhotonMapper(mi.SamplingIntegrator):
             block = film.new_block()
             per_pass = max(1, min(spp, MAX_LANES // (4 * film.n_pixels)))
             for first in range(0, spp, per_pass):
-                L, pos = self.camera_pass(scene, film, maps, seed, first, min(per_pass, spp - first))
-                film.put(block, pos, L)
+                count = min(per_pass, spp - first)
+                L, pos = self.camera_pass(scene, film, maps, seed, first, count)
+                film.put(block, pos, L, per_pixel=count)
                 dr.eval(block.tensor())
             K = self.emission_samples
             if K > 1:
@@ -398,9 +399,9 @@ class PhotonMapper(mi.SamplingIntegrator):
                 extra = (K - 1) * spp
                 per_pass = max(1, min(extra, MAX_LANES // film.n_pixels))
                 for first in range(0, extra, per_pass):
-                    E, pos = self.emission_pass(scene, film, seed, spp + first,
-                                                min(per_pass, extra - first))
-                    film.put(block, pos, E, weight=0.0)
+                    count = min(per_pass, extra - first)
+                    E, pos = self.emission_pass(scene, film, seed, spp + first, count)
+                    film.put(block, pos, E, weight=0.0, per_pixel=count)
                     dr.eval(block.tensor())
             return film.develop(block)
 
