@@ -421,9 +421,8 @@ def test_selection_by_scatter_is_the_selection_by_gather(subset):
 @pytest.mark.parametrize("mode, max_depth", [("vcm", 12), ("bpt", 12), ("vcm", 4)])
 def test_buffer_regrowth_gives_the_same_image(mode, max_depth, monkeypatch):
     """A light vertex buffer that overflows is grown and the light pass traced again: the
-    image is the one a large enough buffer gives, and the same seed gives the same image
-    (up to the order of the light tracer's atomic adds); max_depth 4 ends the sub-paths
-    before Russian roulette."""
+    image is the one a large enough buffer gives, and the same seed gives the same image,
+    bit for bit; max_depth 4 ends the sub-paths before Russian roulette."""
     from pmint.integrators.vcm import VCM
     scene = load_scene("pool", res=24)
     retraced = []
@@ -439,6 +438,54 @@ def test_buffer_regrowth_gives_the_same_image(mode, max_depth, monkeypatch):
     monkeypatch.setattr(VCM, "INITIAL_CAPACITY", 16)
     large, again = run(), run()
     assert retraced[0] >= 1 and retraced[1:] == [0, 0], retraced
-    np.testing.assert_allclose(small, large, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(again, large, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(small, large)
+    np.testing.assert_array_equal(again, large)
     assert small.mean() > 0
+
+
+@pytest.mark.parametrize("mode", ["vcm", "bpt"])
+def test_same_seed_gives_the_same_image(mode):
+    """Renders at one seed are bit-identical. The light tracer's splats into shared pixels
+    were float atomic adds from two threads, in an order that changed from run to run (6
+    of 6 re-renders like these differed, by 1-2 ulp, before they became fixed-point sums:
+    vcm._add_in_any_order). A race: on a one-core machine it would pass either way."""
+    scene = load_scene("cornell-box-spheres", res=64)
+    integ = integrator(mode)
+    first = np.array(mi.render(scene, integrator=integ, spp=4, seed=3))
+    for _ in range(4):
+        np.testing.assert_array_equal(np.array(mi.render(scene, integrator=integ, spp=4,
+                                                         seed=3)), first)
+
+
+@pytest.mark.parametrize("magnitude", [1e-25, 1.0, 1e30])
+def test_sums_in_any_order_are_the_same_and_accurate(magnitude):
+    """_add_in_any_order: the same sums, bit for bit, whatever the order of the adds (lanes
+    permuted), and each pixel within its bound of the float64 sum (u/2 per add, u =
+    2^(ceil log2 max + ceil log2 n - 62)) and two float32 roundings, over values spanning
+    10^-12 to 1 of the largest and at any overall scale (above float32's denormals, which
+    the kernels flush to zero, as they did in the float adds); zeros add nothing."""
+    import drjit as dr
+    from pmint.integrators.vcm import _add_in_any_order
+    rng = np.random.default_rng(5)
+    n, pixels = 200_000, 300
+    vals = (magnitude * 10.0 ** rng.uniform(-12, 0, (3, n))).astype(np.float32)
+    pix = rng.integers(0, pixels + 20, n).astype(np.uint32)     # some beyond: masked off
+    keep = pix < pixels
+
+    def add(order, values):
+        target = mi.Color3f(dr.full(mi.Float, 0.5 * magnitude, pixels))
+        _add_in_any_order(target, [mi.Float(v[order]) for v in values], mi.UInt32(pix[order]),
+                          mi.Bool(keep[order]), n)
+        return np.array(target).T                               # (pixels, 3)
+
+    a = add(np.arange(n), vals)
+    b = add(rng.permutation(n), vals)
+    np.testing.assert_array_equal(a, b)
+    ref = np.stack([np.bincount(pix[keep], v[keep].astype(np.float64), pixels) for v in vals],
+                   axis=1) + 0.5 * magnitude
+    u = 2.0 ** (math.ceil(math.log2(vals[:, keep].max())) + math.ceil(math.log2(n)) - 62)
+    bound = np.bincount(pix[keep], minlength=pixels)[:, None] * u / 2 + \
+        np.abs(ref) * 2.0 ** -23                                 # and float32's roundings
+    assert np.all(np.abs(a - ref) <= bound)
+    zero = add(np.arange(n), np.zeros_like(vals))
+    np.testing.assert_array_equal(zero, np.float32(0.5 * magnitude))

@@ -1064,8 +1064,8 @@ class VCM(mi.SamplingIntegrator):
         if store and do_lt and 0 < n_stored <= cap:
             sp = dr.gather(mi.Vector4f, splats, dr.arange(mi.UInt32, n_stored))
             pixel = dr.reinterpret_array(mi.UInt32, sp.w)
-            _add_at(light_img, mi.Spectrum(*[sp[i] for i in range(dr.size_v(mi.Spectrum))]),
-                    pixel, pixel != _NO_PIXEL)
+            _add_in_any_order(light_img, [sp[i] for i in range(dr.size_v(mi.Spectrum))],
+                              pixel, pixel != _NO_PIXEL, n_stored)
             dr.eval(light_img)
         if not store or n_stored == 0 or n_stored > cap:
             return LightVertices(), n_stored if store else 0, int(n_capped[0])
@@ -1659,6 +1659,44 @@ def _reads_uv_partials(scene) -> bool:
 
 def _add_at(target, value, index, active):
     dr.scatter_add(target, value, index, active, mode=dr.ReduceMode.Direct)
+
+
+#: Bits of the fixed-point sums of :func:`_add_in_any_order` (int64, one bit of headroom).
+_FIXED_BITS = 62
+
+
+def _add_in_any_order(target, values, index, active, n: int):
+    """``target[index[i]] += values[i]`` for the ``n`` lanes of ``values`` (one finite
+    mi.Float per channel of the mi.Spectrum ``target``), with sums that do not depend on
+    the order in which the adds run.
+
+    Float atomic adds do not associate: a pixel's light splats, added by two threads, made
+    ``vcm`` and ``bdpt`` images differ by 1-2 ulp from run to run at a fixed seed. Here each
+    value is rounded to a multiple of u = 2^(ceil(log2 max|v|) + ceil(log2 n) - 62), at most
+    2^62 / n units each, so n of them cannot overflow int64; the multiples are added as
+    int64, which associates, and each pixel's sum is scaled back (a power of two). A value
+    loses at most u/2 <= 2^-61 n max|v|: less than float32's own rounding of it (2^-24 of
+    it) for values above 2^-37 n max|v|, i.e. 2^-19 of the largest splat with 2^18 splats
+    (256²); a darker splat, at most 2^-43 of the largest.
+    """
+    Float64 = dr.float64_array_t(mi.Float)
+    Int64 = dr.int64_array_t(mi.Float)
+    m = mi.Float(0.0)
+    for v in values:
+        m = dr.maximum(m, dr.select(active, dr.abs(v), 0.0))
+    # 1/u; the largest value at least 2^-160 (below any float32, not 0: no 0 x inf), the
+    # bits opaque (n changes every iteration and must not compile a new kernel).
+    top = dr.maximum(Float64(dr.max(m)), 2.0 ** -160)
+    bits = dr.opaque(Float64, _FIXED_BITS - math.ceil(math.log2(max(n, 2))))
+    scale = dr.exp2(bits - dr.ceil(dr.log2(top)))
+    k = len(values)
+    acc = dr.zeros(Int64, k * dr.width(target))
+    for c, v in enumerate(values):    # (every add before any read: one kernel)
+        dr.scatter_add(acc, Int64(dr.round(Float64(v) * scale)), index * k + c, active,
+                       mode=dr.ReduceMode.Direct)
+    for c in range(k):
+        target[c] = target[c] + mi.Float(Float64(dr.gather(Int64, acc, dr.arange(
+            mi.UInt32, dr.width(target)) * k + c)) / scale)
 
 
 #: Ray origins are offset off their surface by SPAWN_OFFSET (1 + max|p|) along the normal.
