@@ -275,6 +275,12 @@ def test_film_put_of_runs_per_pixel_is_the_lane_by_lane_splat(rfilter):
     assert out[0][..., -1].min() > 0
 
 
+def test_sum_runs_refuses_lanes_that_are_not_whole_runs():
+    from pmint.integrators.common import sum_runs
+    with pytest.raises(ValueError, match="not runs of 4"):
+        sum_runs([mi.Float(np.ones(10, dtype=np.float32))], 10, 4)
+
+
 
 @pytest.mark.parametrize("sampler", ["stratified", "ldsampler", "multijitter"])
 def test_passes_of_any_sample_count_with_a_sampler_that_rounds_counts(sampler):

@@ -117,6 +117,8 @@ def sum_runs(arrays, lanes: int, run: int):
     one-lane array counts as that value on every lane), each run added in lane order, and
     the first lane of each run: (sums, first). One symbolic loop over an opaque ``run``,
     unlike ``dr.block_sum``, whose kernel has the run length in it (one kernel per spp)."""
+    if run < 1 or lanes % run:
+        raise ValueError(f"sum_runs(): {lanes} lanes are not runs of {run}")
     n = lanes // run
     count = dr.opaque(mi.UInt32, run)
     first = dr.arange(mi.UInt32, n) * count
