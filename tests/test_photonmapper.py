@@ -354,7 +354,11 @@ def test_second_render_compiles_no_kernel():
     import gc
     gc.collect()
     scene = load_scene("cornell-box-spheres", res=8)
-    props = {"type": "photonmapper", "global_photons": 6_000, "caustic_photons": 6_000}
+    # 40 K global photons: dense enough that the fixed radius of the gather's direct
+    # estimates is the density radius, which the stored photon count (the seed) sets, not
+    # the global_lookup_radius cap (at 6 K it was the cap, and a radius baked in as a
+    # literal, one compile per render, went unseen).
+    props = {"type": "photonmapper", "global_photons": 40_000, "caustic_photons": 6_000}
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     try:
         dr.kernel_history()

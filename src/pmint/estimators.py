@@ -178,7 +178,9 @@ def knn_radiance(photons, grid, si, bsdf, k: int, r_max: float, min_photons: int
     if k > 0:
         r, found = knn_radius(grid, si.p, k, r_max, active, r_guess)
     else:
-        r = mi.Float(r_max)
+        # Opaque: r_max comes from the photon count (density_radius), which changes with the
+        # seed, and a literal compiled the estimate's kernel again for every render.
+        r = dr.opaque(mi.Float, r_max)
     L, count = photon_radiance(photons, grid, si, bsdf, r, kernel, active, max_depth,
                                transmission, lambertian, only_lambertian)
     if kernel == "box":

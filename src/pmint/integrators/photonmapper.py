@@ -34,7 +34,7 @@ from ..tracing.rays import sample_emitter_visible, spawn_ray
 from ..tracing.transport import (has_null, has_smooth_transmission,
                                  intersect, sample_lobes, scene_lobes,
                                  SceneLobes)
-from .common import (RNG, Film, accumulator, add_at, begin_render, mis_power,
+from .common import (RNG, Film, accumulator, add_at, begin_render, compact, mis_power,
                      plain_seed, seed_hash)
 from .photonmapper_media import (beam_radiance, build_volume_map, point_radiance,
                                  single_scattering)
@@ -633,11 +633,11 @@ class PhotonMapper(mi.SamplingIntegrator):
         L, found = cached_radiance(cache, si, si.bsdf(), active & ~glossy)
         direct = active & ~found   # glossy or transmission lobes, or no cached point near
         dr.eval(L, direct)
-        idx = dr.compress(direct)
+        idx, keep_w = compact(direct)   # (>= 2 lanes: no broadcast variant of the kernels)
         if dr.width(idx):
             si_d = dr.gather(mi.SurfaceInteraction3f, si, idx)
             L_d = self.estimate(maps, "global", si_d, True, gather=True)
-            add_at(L, L_d, idx)
+            add_at(L, L_d * keep_w, idx)
             dr.eval(L)
         return L
 
