@@ -369,6 +369,32 @@ def test_knn_matches_brute_force(name):
             assert np.mean(rk < r_max) > 0.5  # the test exercises the refinement
 
 
+@pytest.mark.parametrize("growth", [None, 2.0, 4.0])
+def test_knn_radius_by_growing_radii_is_the_same_knn(growth):
+    """estimators.knn_radius: a first radius, then (growth) larger ones for the lanes that
+    did not find k, gives grid.knn's answer at r_max bit for bit, on clustered points where
+    some lanes need every radius and some find fewer than k within r_max."""
+    from pmint.estimators import knn_radius
+    rng = np.random.default_rng(23)
+    P = clustered(rng, 3000)
+    grid = HashGrid(point3f(P), 0.02)
+    Q = queries(rng, P, 0.02, n=400)
+    k, r_max = 12, 0.3
+    calls = []
+    knn = grid.knn
+    grid.knn = lambda q, kk, r, *a: (calls.append(float(r)), knn(q, kk, r, *a))[1]
+    r, found = knn_radius(grid, point3f(Q), k, r_max, r_guess=0.02, growth=growth)
+    del grid.knn
+    ref_r, ref_n = grid.knn(point3f(Q), k, r_max)
+    np.testing.assert_array_equal(r.numpy(), ref_r.numpy())
+    np.testing.assert_array_equal(found.numpy(), ref_n.numpy() >= k)
+    f = found.numpy()
+    assert 0 < f.sum() < len(f)      # some lanes find fewer than k within r_max
+    expected = [0.02, r_max] if growth is None else \
+        [min(r_max, 0.02 * growth ** i) for i in range(1 + math.ceil(math.log(r_max / 0.02, growth)))]
+    np.testing.assert_allclose(calls, expected)
+
+
 def test_knn_unbounded_and_large_k():
     rng = np.random.default_rng(11)
     P = clustered(rng, 1500)

@@ -198,17 +198,29 @@ def density_radius(n_photons: int, area: float, k: int, factor: float = 2.0) -> 
     return factor * (k * area / (dr.pi * n_photons)) ** 0.5
 
 
-def knn_radius(grid, p, k: int, r_max: float, active=True, r_guess: float | None = None):
-    """(r, found): distance to the k-th nearest photon where k lie within r_max, else r_max."""
+def knn_radius(grid, p, k: int, r_max: float, active=True, r_guess: float | None = None,
+               growth: float | None = None):
+    """(r, found): distance to the k-th nearest photon where k lie within r_max, else r_max.
+
+    ``r_guess``: a first search radius; the lanes with fewer than k photons within it
+    search again at r_max, or, with ``growth``, at r_guess·growth, r_guess·growth², ...
+    (capped at r_max). A k-NN pass visits every photon within its radius, so lanes in
+    sparse regions pay for the largest ball only. The result is the exact k-NN either way.
+    """
     if r_guess is None or not (0 < r_guess < r_max):
         r, n = grid.knn(p, k, r_max, active)
         return r, n >= k
     r, n = grid.knn(p, k, r_guess, active)
-    again = dr.compress(mi.Bool(active) & (n < k))
-    if dr.width(again):
-        r2, n2 = grid.knn(dr.gather(mi.Point3f, p, again), k, r_max)
+    radius = r_guess
+    while radius < r_max:
+        radius = r_max if growth is None else min(r_max, radius * growth)
+        again = dr.compress(mi.Bool(active) & (n < k))
+        if dr.width(again) == 0:
+            break
+        r2, n2 = grid.knn(dr.gather(mi.Point3f, p, again), k, radius)
         dr.scatter(r, r2, again)
         dr.scatter(n, n2, again)
+        dr.eval(r, n)
     return r, n >= k
 
 

@@ -37,7 +37,7 @@ import math
 import drjit as dr
 import mitsuba as mi
 
-from ..estimators import smooth_context
+from ..estimators import knn_radius, smooth_context
 from ..tracing.media import (after_surface, phase_context, sample_emitter_medium,
                              spawn_from_medium, walk_to_event)
 from ..tracing.rays import spawn_ray
@@ -86,9 +86,13 @@ def auto_volume_radius(scene: mi.Scene, photon_count: int, cap: float, max_depth
     grid = HashGrid(pv.position, fallback, active=None)
     step = max(1, len(pv) // PILOT_QUERIES)
     q = dr.gather(mi.Point3f, pv.position, dr.arange(mi.UInt32, 0, len(pv), step))
-    r_k, count = grid.knn(q, k + 1, 8.0 * fallback)   # k + 1: the query is a photon itself
+    # k + 1: the query is a photon itself. 2x first, then 4x and 8x for the lanes that did
+    # not find k + 1 (the same exact k-NN): a pass visits every photon within its radius,
+    # and one pass at 8x took 1.75 s for 4 K queries where the photons are sparser than the
+    # bounding box suggests (support matrix, sensor medium; 0.47 s in three passes).
+    r_k, found = knn_radius(grid, q, k + 1, 8.0 * fallback, r_guess=2.0 * fallback, growth=2.0)
     import numpy as np
-    r = np.array(r_k)[np.array(count) >= k + 1]
+    r = np.array(r_k)[np.array(found)]
     if len(r) == 0:
         return fallback
     return float(min(cap, np.median(r) * (n / float(photon_count)) ** (1.0 / 3.0)))
