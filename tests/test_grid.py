@@ -393,6 +393,8 @@ def test_knn_radius_by_growing_radii_is_the_same_knn(growth):
     expected = [0.02, r_max] if growth is None else \
         [min(r_max, 0.02 * growth ** i) for i in range(1 + math.ceil(math.log(r_max / 0.02, growth)))]
     np.testing.assert_allclose(calls, expected)
+    with pytest.raises(ValueError, match="growth"):
+        knn_radius(grid, point3f(Q), k, r_max, r_guess=0.02, growth=1.0)
 
 
 def test_knn_unbounded_and_large_k():

@@ -207,6 +207,8 @@ def knn_radius(grid, p, k: int, r_max: float, active=True, r_guess: float | None
     (capped at r_max). A k-NN pass visits every photon within its radius, so lanes in
     sparse regions pay for the largest ball only. The result is the exact k-NN either way.
     """
+    if growth is not None and not growth > 1.0:
+        raise ValueError(f"knn_radius(): `growth` must be > 1, got {growth!r}")
     if r_guess is None or not (0 < r_guess < r_max):
         r, n = grid.knn(p, k, r_max, active)
         return r, n >= k
