@@ -222,7 +222,6 @@ def knn_radius(grid, p, k: int, r_max: float, active=True, r_guess: float | None
         r2, n2 = grid.knn(dr.gather(mi.Point3f, p, again), k, radius)
         dr.scatter(r, r2, again)
         dr.scatter(n, n2, again)
-        dr.eval(r, n)
     return r, n >= k
 
 
