@@ -185,13 +185,13 @@ def compact(mask):
     return idx, w
 
 
-def add_at(target, value, index) -> None:
-    """``target[index] += value`` with atomics (ReduceMode.Direct).
+def add_at(target, value, index, active=True) -> None:
+    """``target[index] += value`` where ``active``, with atomics (ReduceMode.Direct).
 
     Dr.Jit's default for LLVM expands the target into per-thread copies and bakes its size
     into the kernel: every new batch size (spp, vertex count) compiled new kernels.
     """
-    dr.scatter_add(target, value, index, mode=dr.ReduceMode.Direct)
+    dr.scatter_add(target, value, index, active, mode=dr.ReduceMode.Direct)
 
 
 def mis_power(n_a, pdf_a, n_b, pdf_b):

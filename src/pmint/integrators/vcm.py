@@ -74,7 +74,7 @@ from ..tracing.photons import SAFETY_MAX_DEPTH
 from ..tracing.rays import surface_offset
 from . import vcm_media as VM
 from .vcm_media import Vertex
-from .common import (RNG, Film, begin_render, iteration_count, plain_seed, seed_hash,
+from .common import (RNG, Film, add_at, begin_render, iteration_count, plain_seed, seed_hash,
                      while_active)
 from ..partial import Partial
 
@@ -1031,7 +1031,7 @@ class VCM(mi.SamplingIntegrator):
                     dr.scatter(splats, mi.Vector4f(*c, dr.reinterpret_array(mi.Float, no_pixel)),
                                slot, ok)
                 else:
-                    _add_at(light_img, value, pidx, vis)
+                    add_at(light_img, value, pidx, vis)
             # ---------------------- continue (eq. 34-36, the part known at scattering)
             capped |= valid & (depth >= max_d) & (md == -1)
             out = self._scatter(v, ctx, r, go, depth >= rr_depth, True, ray, beta, dvcm, dvc,
@@ -1655,10 +1655,6 @@ def _reads_uv_partials(scene) -> bool:
     then store them)."""
     names = " ".join(str(s.bsdf()) for s in scene.shapes() if s.bsdf() is not None)
     return "BumpMap" in names or "NormalMap" in names
-
-
-def _add_at(target, value, index, active):
-    dr.scatter_add(target, value, index, active, mode=dr.ReduceMode.Direct)
 
 
 #: Bits of the fixed-point sums of :func:`_add_in_any_order` (int64, one bit of headroom).
