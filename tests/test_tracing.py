@@ -241,32 +241,56 @@ def _tail_scenes():
                                                   "material": diffuse([0.7] * 3)},
                     "to_world": mi.ScalarTransform4f().translate([0, 0.5, 0]).rotate(
                         [1, 0, 0], 90).scale(0.6)}
-    return {"glass": glass, "mask": mask}
+    fog = mi.cornell_box()
+    fog["fog"] = {"type": "homogeneous", "sigma_t": 0.5, "albedo": 0.8, "id": "fog"}
+    fog["light"]["exterior"] = {"type": "ref", "id": "fog"}
+    fog["sensor"]["medium"] = {"type": "ref", "id": "fog"}
+    # A milky hg medium inside a glass ball: long paths of delta and medium events.
+    liquid = mi.cornell_box()
+    liquid["ball"] = {"type": "sphere", "center": [0, -0.4, 0], "radius": 0.45,
+                      "bsdf": {"type": "dielectric"},
+                      "interior": {"type": "homogeneous", "sigma_t": 4.0, "albedo": 0.95,
+                                   "phase": {"type": "hg", "g": 0.6}}}
+    return {"glass": glass, "mask": mask, "fog": fog, "liquid": liquid}
 
 
 @pytest.mark.parametrize("case, caustic_only", [("glass", False), ("glass", True),
-                                                ("mask", False)])
+                                                ("mask", False), ("fog", False),
+                                                ("liquid", False)])
 def test_tail_loop_stores_the_wavefronts_records(monkeypatch, case, caustic_only):
     """Russian roulette's tail traced in one symbolic loop (photons._trace_tail) stores the
     records, rays and counts of the wavefront, bit for bit up to order: per path the same
     bounce and the same random numbers. Also with the loop handing paths back to the
-    loop again after TAIL_STEPS = 3 bounces, and with the whole pass in the loop. (Scenes
-    with media keep the wavefront: photons.TAIL_LANES.)"""
+    loop again after TAIL_STEPS = 3 bounces, and with the whole pass in the loop. In media
+    (fog, liquid) the volume records too."""
     from pmint.tracing import photons
     scene = mi.load_dict(_tail_scenes()[case])
     n = 20_000
-    out = {}
+    out, tails = {}, {}
+    real = photons._trace_tail
     for name, lanes, steps in [("wavefront", 0, 32), ("default", photons.TAIL_LANES, 32),
                                ("loop", 1 << 30, 32), ("hand-back", 1 << 30, 3)]:
         monkeypatch.setattr(photons, "TAIL_LANES", lanes)
         monkeypatch.setattr(photons, "TAIL_STEPS", steps)
+        tails[name] = 0
+
+        def counted(*a, name=name, **kw):
+            tails[name] += 1
+            return real(*a, **kw)
+        monkeypatch.setattr(photons, "_trace_tail", counted)
         out[name] = trace_photons(scene, n, seed=6, caustic_only=caustic_only)
+    assert tails["wavefront"] == 0 and min(tails["loop"], tails["hand-back"]) > 0, tails
     ref = out.pop("wavefront")
     assert len(ref) > n // 10
+    media = case in ("fog", "liquid")
+    if media:
+        assert len(ref.volume) > n // 10
     for name, pm in out.items():
         assert (len(pm), pm.n_rays, pm.n_dropped, pm.n_capped) == \
             (len(ref), ref.n_rays, ref.n_dropped, ref.n_capped), name
         assert np.array_equal(sorted_records(pm), sorted_records(ref)), name
+        if media:
+            assert np.array_equal(sorted_records(pm.volume), sorted_records(ref.volume)), name
 
 
 def test_tail_loop_counts_paths_at_the_safety_cap(monkeypatch):

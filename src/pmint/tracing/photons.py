@@ -74,12 +74,18 @@ RESERVE_GROWTH = 1.25
 #: to TAIL_STEPS slots per path: 13 MB at most. Measured at 250 K paths (/tmp A/B, one
 #: process, three scenes): 1.03-1.06x at max_depth 10, 1.24-1.61x unbounded (sppm's and
 #: photonmapper's default); 4 K-32 K lanes were alike. A constant, like PILOT_FREE_BYTES:
-#: the records' order, hence float sums, is the same on every machine. Not in scenes with
-#: media: there the loop's kernel (free flights, phase sampling) was right, but a later
-#: kernel of the same process, SPPM's volume gather, then failed to compile in Dr.Jit 1.5
-#: ("jit_llvm_compile(): ... invalid redefinition of function func_...", and an abort: a
-#: callable emitted twice), in the full test suite
-#: (tests/test_media.py::test_medium_inside_a_dielectric_against_its_reference).
+#: the records' order, hence float sums, is the same on every machine. In scenes with media
+#: too (free flights and phase sampling in the loop, volume records in arrays of their
+#: own), since 2026-12-24: paths in media are long (albedos near 1), and their tail as a
+#: wavefront was mostly tracing and launching. scenes/glass-of-liquid.xml at 32², sppm, 4
+#: iterations of 100 K paths: 2,900 kernels and 3.2-3.7 s per render (0.6 s in kernels)
+#: as a wavefront, 465 kernels and 1.1 s with the loop; sppm iterations of 250 K paths at
+#: 128² 1.3-2.9x faster (/tmp A/B, fog box, glass of liquid, volumetric caustic),
+#: photonmapper renders 1.1-1.2x. Media were left out on 2026-12-22 after a full-suite
+#: run aborted in Dr.Jit 1.5 ("jit_llvm_compile(): ... invalid redefinition of function
+#: func_...", in SPPM's volume gather, a later kernel than the loop's, of
+#: tests/test_media.py::test_medium_inside_a_dielectric_against_its_reference); the full
+#: suites of 2026-12-24 with media in the loop did not abort.
 TAIL_LANES = 1 << 14
 TAIL_STEPS = 32
 #: After this many delta scatterings in a row, Russian roulette survives with at most
@@ -437,8 +443,8 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
                  sink, null=False, media=None, em_media=None, vsink=None):
     """One chunk of photon paths [offset, offset + n) of the pass; ``sink`` gets its encoded
     records, lists [position, flux, wi, normal|depth|caustic]. A wavefront (one compacted
-    kernel per bounce) while more than TAIL_LANES paths are alive, then (scenes without
-    media) :func:`_trace_tail`, one symbolic loop: the same bounce (:func:`_bounce`) and,
+    kernel per bounce) while more than TAIL_LANES paths are alive, then
+    :func:`_trace_tail`, one symbolic loop: the same bounce (:func:`_bounce`) and,
     per path, the same random numbers, so the same records either way (in another order).
     ``null``: the scene has null BSDF components; a photon sampling one passes through and
     the pass counts no segment (depth) and no delta scattering (tracing/transport.py).
@@ -487,8 +493,8 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
         rng_state, rng_inc = g(rng.state), g(rng.inc)
         rng = mi.PCG32(rng)
         rng.state, rng.inc = rng_state, rng_inc
-        if live <= TAIL_LANES and not has_media:
-            state, rng, alive, steps = _trace_tail(k, state, rng, ~pad, sink)
+        if live <= TAIL_LANES:
+            state, rng, alive, steps = _trace_tail(k, state, rng, ~pad, sink, vsink)
             rays += steps
             continue
         rays += live
@@ -652,29 +658,35 @@ def _bounce(k: _Pass, state, rng, active) -> _Bounced:
     return _Bounced(n_state, go & (depth < k.cap), rec, keep, vrec, vkeep)
 
 
-def _trace_tail(k: _Pass, state, rng, go, sink):
+def _trace_tail(k: _Pass, state, rng, go, sink, vsink=None):
     """Russian roulette's tail: the paths ``go`` of a small wavefront (at most TAIL_LANES),
     traced on in ONE symbolic loop of :func:`_bounce` for up to TAIL_STEPS bounces each,
     instead of a compacted kernel per bounce (each costs ~1 ms of tracing and launching
     however few its lanes: a 250 K-path pass had 40 of its 49 bounces below 5 K lanes).
-    Surfaces only (TAIL_LANES: not in scenes with media). Records go to slot (lane, step)
-    of TAIL_STEPS x lanes arrays and are compacted once (a deterministic order, unlike
-    atomic counters). Returns the state after the loop, the paths still alive (they
-    reached TAIL_STEPS: the loop takes them on again) and the rays traced."""
-    assert not k.media
+    Records go to slot (lane, step) of TAIL_STEPS x lanes arrays (surface records; in scenes
+    with media, volume records to arrays of their own, given to ``vsink``) and are compacted
+    once (a deterministic order, unlike atomic counters). Returns the state after the loop,
+    the paths still alive (they reached TAIL_STEPS: the loop takes them on again) and the
+    rays traced."""
     w = dr.width(go)
     base = dr.arange(mi.UInt32, w) * TAIL_STEPS
-    buf = [dr.empty(t, w * TAIL_STEPS) for t in _RecordStore.types()]
-    kept = dr.zeros(mi.Bool, w * TAIL_STEPS)
-    dr.make_opaque(kept)
-    dr.eval(*buf)
+    volume = bool(k.media) and not k.caustic_only
+    outs = [(sink, [dr.empty(t, w * TAIL_STEPS) for t in _RecordStore.types()],
+             dr.zeros(mi.Bool, w * TAIL_STEPS))]
+    if volume:
+        outs.append((vsink, [dr.empty(t, w * TAIL_STEPS) for t in _RecordStore.types()],
+                     dr.zeros(mi.Bool, w * TAIL_STEPS)))
+    for _, buf, kept in outs:
+        dr.make_opaque(kept)
+        dr.eval(*buf)
 
     def body(step, running, go, rng, *st):
         b = _bounce(k, list(st), rng, running)
         slot = base + step
-        for x, y in zip(buf, b.rec):
-            dr.scatter(x, y, slot, b.keep)
-        dr.scatter(kept, True, slot, b.keep)
+        for (_, buf, kept), rec, keep in zip(outs, (b.rec, b.vrec), (b.keep, b.vkeep)):
+            for x, y in zip(buf, rec):
+                dr.scatter(x, y, slot, keep)
+            dr.scatter(kept, True, slot, keep)
         step = step + 1
         return (step, b.alive & (step < TAIL_STEPS), b.alive, rng, *b.state)
 
@@ -685,11 +697,12 @@ def _trace_tail(k: _Pass, state, rng, go, sink):
     # scatters) again when read. rng.inc is the input's (common.keep_increments), a gather
     # of the compaction: stored here, in the loop's kernel, it needs no kernel of its own
     # when paths come back to the loop (one that only such passes would run).
-    dr.eval(step, go, rng.state, rng.inc, *state, *buf, kept)
+    dr.eval(step, go, rng.state, rng.inc, *state, *(x for o in outs for x in o[1] + [o[2]]))
     steps = int(dr.sum(step)[0])
-    sidx = dr.compress(kept)
-    if dr.width(sidx) > 0:
-        rec = [dr.gather(type(x), x, sidx) for x in buf]
-        dr.eval(*rec)
-        sink(rec)
+    for out, buf, kept in outs:
+        sidx = dr.compress(kept)
+        if dr.width(sidx) > 0:
+            rec = [dr.gather(type(x), x, sidx) for x in buf]
+            dr.eval(*rec)
+            out(rec)
     return list(state), rng, go, steps
