@@ -297,6 +297,34 @@ def test_photonmapper_agrees_with_volpath_in_a_fog_box(case):
     assert integ.stats["volume_photons_stored"] > 0 and integ.stats["volume_radius_median"] > 0
 
 
+def test_volume_map_radii_are_the_brute_force_knn():
+    """build_volume_map's radii (its pilot and rounds of growing radii over grids of their
+    own cells) against scipy's k-d tree: the distance to the k-th nearest volume photon,
+    itself included, or r_max where fewer than k lie within it; coincident photons get a
+    tiny sphere. Points: a dense cluster, a sparse spread, far loners, 20 copies of one."""
+    from scipy.spatial import cKDTree
+    from pmint.integrators.photonmapper_media import build_volume_map
+    from pmint.tracing.photons import PhotonMap
+    rng = np.random.default_rng(3)
+    pts = np.concatenate([rng.normal(0.5, 0.01, (20_000, 3)), rng.random((5_000, 3)),
+                          rng.random((50, 3)) * 40 + 5, np.full((20, 3), 0.25)]).astype(np.float32)
+    n, k, r_max = len(pts), 16, 0.08
+    flux_t = mi.Float if dr.size_v(mi.Spectrum) == 1 else mi.UInt32
+    pv = PhotonMap(mi.Point3f(*pts.T), dr.zeros(flux_t, n), dr.zeros(mi.UInt32, n),
+                   dr.arange(mi.UInt32, n), n_paths=n)
+    vm = build_volume_map(pv, k, r_max)
+    # The map is in grid order; nd_code (here the input index) says where each photon came from.
+    src = np.array(vm.photons.nd_code)
+    got = np.empty(n)
+    got[src] = np.array(vm.beams.radii)
+    d = cKDTree(pts.astype(np.float64)).query(pts.astype(np.float64), k=k)[0][:, -1]
+    want = np.where(d <= r_max, d, r_max)
+    same = np.all(pts == pts[-1], axis=1)
+    assert np.allclose(got[~same], want[~same], rtol=1e-5, atol=1e-7)
+    assert np.all((got[same] > 0) & (got[same] < 1e-5))
+    assert (want[~same] < r_max).mean() > 0.5 and (want == r_max).sum() > 1000   # both kinds
+
+
 @pytest.mark.parametrize("het", [False, True], ids=["homogeneous", "heterogeneous"])
 def test_photonmapper_compiles_no_kernel_in_a_second_render(het):
     """A second render of a media scene (another seed: other photon and sphere counts, other
