@@ -40,7 +40,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..estimators import _KERNEL_AREA, kernel_weight, knn_radius
+from ..estimators import _KERNEL_AREA, kernel_weight
 from ..search.beams import BeamGrid
 from ..search.grid import HashGrid
 from ..tracing.media import free_flight, phase_context, sample_emitter_medium
@@ -51,18 +51,19 @@ from ..tracing.media import free_flight, phase_context, sample_emitter_medium
 MAX_RATIO_STEPS = 64
 #: Photons whose k-NN distance sizes the grid of the radius search.
 PILOT_QUERIES = 4096
-#: ... searched (exact k-NN, estimators.knn_radius) from PILOT_CELL · r_max, growing x 2,
-#: in a grid of cells PILOT_CELL · r_max: one search at r_max in the map's cells of 2 r_max
-#: visited thousands of photons per query in a dense medium (scenes/glass-of-liquid.xml:
-#: 0.63 s for 4 K queries, a third of the map's build).
+#: ... searched at r_max in a grid of cells PILOT_CELL · r_max: the map's cells of 2 r_max
+#: made each query visit thousands of photons in a dense medium (scenes/glass-of-liquid.xml:
+#: 0.63 s for 4 K queries, a third of the map's build). (Growing radii, estimators.knn_radius,
+#: were faster still, but a second render then compiled a kernel, cause not found:
+#: tests/test_media.py::test_photonmapper_compiles_no_kernel_in_a_second_render.)
 PILOT_CELL = 0.25
 #: The volume map's k-NN rounds (build_volume_map): the first search radius over the lower
 #: quartile of the pilot's k-NN distances, the growth per round, and the cell edge of each
 #: round's grid over its radius. A query visits the cells its ball touches: 8 cells of edge
 #: 2r hold 64 r³ of photons, 27 of edge r 27 r³ (cells of r/2: 125 cells, and slower).
 #: Measured 2026-12-24 (/tmp A/B, 250 K volume paths, the same radii): the pilot above and
-#: cells of r instead of 2r built the map 2.28x (glass of liquid: 2.16 -> 0.95 s), 1.69x
-#: (fog box: 6.64 -> 3.94 s) and 1.65x (volumetric caustic) faster than before.
+#: cells of r instead of 2r built the map 2.02x (glass of liquid: 2.66 -> 1.32 s), 1.64x
+#: (fog box: 7.62 -> 4.65 s) and 1.11x (volumetric caustic) faster than before.
 VOLUME_KNN_FIRST = 1.5
 VOLUME_KNN_GROWTH = 4.0
 VOLUME_KNN_CELL = 1.0
@@ -92,8 +93,8 @@ def build_volume_map(pv, k: int, r_max: float) -> VolumeMap | None:
     step = max(1, n // PILOT_QUERIES)
     q = dr.gather(mi.Point3f, grid.points, dr.arange(mi.UInt32, 0, n, step))
     pilot = HashGrid(grid.points, PILOT_CELL * r_max, table_size=n)
-    r_p, ok_p = knn_radius(pilot, q, kk, r_max, r_guess=PILOT_CELL * r_max, growth=2.0)
-    rp = np.where(np.asarray(ok_p), np.asarray(r_p), np.inf)
+    r_p, c_p = pilot.knn(q, kk, r_max)
+    rp = np.where(np.asarray(c_p) >= kk, np.asarray(r_p), np.inf)
     del pilot
     r_med = float(np.median(np.minimum(rp, r_max)))
     # k-NN by growing search radii (x VOLUME_KNN_GROWTH per round up to r_max), each round

@@ -71,7 +71,8 @@ RESERVE_MARGIN = 0.05
 RESERVE_GROWTH = 1.25
 #: A chunk's wavefront of at most this many live paths (Russian roulette's tail) is traced
 #: on in one symbolic loop (_trace_tail), TAIL_STEPS bounces at a time, its records written
-#: to TAIL_STEPS slots per path: 13 MB at most. Measured at 250 K paths (/tmp A/B, one
+#: to TAIL_STEPS slots per path: 13 MB at most (twice in scenes with media, whose volume
+#: records have arrays of their own). Measured at 250 K paths (/tmp A/B, one
 #: process, three scenes): 1.03-1.06x at max_depth 10, 1.24-1.61x unbounded (sppm's and
 #: photonmapper's default); 4 K-32 K lanes were alike. A constant, like PILOT_FREE_BYTES:
 #: the records' order, hence float sums, is the same on every machine. In scenes with media
