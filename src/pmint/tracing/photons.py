@@ -495,7 +495,8 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
         rng = mi.PCG32(rng)
         rng.state, rng.inc = rng_state, rng_inc
         if live <= TAIL_LANES:
-            state, rng, alive, steps = _trace_tail(k, state, rng, ~pad, sink, vsink)
+            state, rng, alive, steps = _trace_tail(k, state, rng, ~pad, sink,
+                                                   vsink if volume else None)
             rays += steps
             continue
         rays += live
@@ -664,17 +665,16 @@ def _trace_tail(k: _Pass, state, rng, go, sink, vsink=None):
     traced on in ONE symbolic loop of :func:`_bounce` for up to TAIL_STEPS bounces each,
     instead of a compacted kernel per bounce (each costs ~1 ms of tracing and launching
     however few its lanes: a 250 K-path pass had 40 of its 49 bounces below 5 K lanes).
-    Records go to slot (lane, step) of TAIL_STEPS x lanes arrays (surface records; in scenes
-    with media, volume records to arrays of their own, given to ``vsink``) and are compacted
+    Records go to slot (lane, step) of TAIL_STEPS x lanes arrays (surface records; with a
+    ``vsink``, the volume records to arrays of their own, given to it) and are compacted
     once (a deterministic order, unlike atomic counters). Returns the state after the loop,
     the paths still alive (they reached TAIL_STEPS: the loop takes them on again) and the
     rays traced."""
     w = dr.width(go)
     base = dr.arange(mi.UInt32, w) * TAIL_STEPS
-    volume = bool(k.media) and not k.caustic_only
     outs = [(sink, [dr.empty(t, w * TAIL_STEPS) for t in _RecordStore.types()],
              dr.zeros(mi.Bool, w * TAIL_STEPS))]
-    if volume:
+    if vsink is not None:
         outs.append((vsink, [dr.empty(t, w * TAIL_STEPS) for t in _RecordStore.types()],
                      dr.zeros(mi.Bool, w * TAIL_STEPS)))
     for _, buf, kept in outs:
