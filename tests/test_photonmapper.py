@@ -36,8 +36,9 @@ def test_point_light_over_plane(final_gather):
     I, h, rho = 10.0, 1.0, 0.5
     scene = mi.load_dict(point_over_plane(I, h, rho))
     # With final gathering the photons meet no gather ray (the plane has no indirect light:
-    # they all leave to the empty sky), so 2 M of them (23 s, most of it the irradiance
-    # precomputation at every 4th photon) would change nothing but the time.
+    # they all leave to the empty sky), so 2 M of them would change nothing but the time
+    # (1.1 s a render; 47 s before the irradiance cache thinned the photons it reads where
+    # they crowd, under the light).
     integ = {"type": "photonmapper", "final_gather": final_gather,
              "global_photons": 20_000 if final_gather else 2_000_000,
              "lookup_size": 0, "global_lookup_radius": 0.002, "min_photons": 0,
@@ -343,6 +344,136 @@ def test_irradiance_cache_lookups_match_brute_force():
     ref = A * (take @ E) / np.maximum(cnt, 1)[:, None] / math.pi
     assert (ok & (cnt > 0)).sum() > 0.8 * n    # the lookups do find cache points
     np.testing.assert_allclose(L[ok], ref[ok], rtol=2e-5, atol=1e-7)
+
+
+def _cache_inputs(scene_dict_or_scene, photons, seed):
+    """The photon map, its grid and the cache points as precompute_irradiance draws them."""
+    from pmint.estimators import _is_cache_point, density_radius
+    scene = (mi.load_dict(scene_dict_or_scene) if isinstance(scene_dict_or_scene, dict)
+             else scene_dict_or_scene)
+    pm = mi.load_dict({"type": "photonmapper", "global_photons": photons, "caustic_photons": 0})
+    maps = pm.build_maps(scene, seed)
+    photon_map, grid = maps["global_map"], maps["global_map_grid"]
+    n = len(photon_map)
+    idx = dr.compress(_is_cache_point(dr.arange(mi.UInt32, n), 4))
+    p = dr.gather(mi.Point3f, photon_map.position, idx)
+    n_o = photon_map.gather_normal(idx)
+    k = max(pm.lookup_size // 4, 8)
+    r = min(maps["radius_global"], density_radius(n, pm.stats["scene"].smooth_area, k, 1.0))
+    return photon_map, grid, p, n_o, r, k
+
+
+def _np3(v):
+    return np.stack([np.asarray(c, dtype=np.float64) for c in (v.x, v.y, v.z)], 1)
+
+
+def test_dense_cache_points_read_thinned_photons_exactly():
+    """Where photons crowd (a point light 1 above a plane: 1600x the mean density under it),
+    the irradiance cache's points read one photon in 4^j (estimators.dense_levels), weighted
+    by the inverse of the fraction kept: against a brute-force sum over the same photons (not cache points, kept at the
+    point's level, same side, normal within 60°), and with levels that bound the photons
+    a point reads (the precompute's cost: a lamp in a shade took 29 s of a 30 s render)."""
+    from scipy.spatial import cKDTree
+    from conftest import point_over_plane
+    from pmint.estimators import (DENSE_FACTOR, _is_cache_point, _kept_at_level,
+                                  cache_irradiance, dense_levels)
+    photons, grid, p, n_o, r, k = _cache_inputs(point_over_plane(10.0, 1.0, 0.5), 400_000, 5)
+    level = dense_levels(p, r, k, 4)
+    assert len(np.bincount(level)) >= 4 and (np.bincount(level)[:4] >= 500).all(), \
+        np.bincount(level)
+    E = cache_irradiance(photons, grid, p, n_o, r, k, 4)
+    E = np.asarray(E[0], dtype=np.float64)
+    n = len(photons)
+    X, WI, N = _np3(photons.position), _np3(photons.wi), _np3(photons.normal)
+    phi = np.asarray(photons.flux[0], dtype=np.float64)
+    j = dr.arange(mi.UInt32, n)
+    free = ~np.asarray(_is_cache_point(j, 4))
+    kept = [free] + [free & np.asarray(_kept_at_level(j, lv)) for lv in range(1, level.max() + 1)]
+    # Weighted by the inverse of the fraction kept (4^-j within binomial noise).
+    weight = [free.sum() / kl.sum() for kl in kept]
+    assert np.allclose(weight, 4.0 ** np.arange(len(kept)), rtol=0.1)
+    P, NO = _np3(p), _np3(n_o)
+    r2 = np.float64(np.float32(r)) ** 2
+    rng = np.random.default_rng(0)
+    pick = np.concatenate([rng.choice(np.flatnonzero(level == lv), min(150, (level == lv).sum()),
+                                      replace=False) for lv in np.unique(level)])
+    tree = cKDTree(X)
+    read = np.zeros(len(pick))
+    for t, i in enumerate(pick):
+        cand = np.array(tree.query_ball_point(P[i], 1.001 * r))
+        d2 = ((X[cand] - P[i]) ** 2).sum(1)
+        take = (WI[cand] @ NO[i] > 0) & (N[cand] @ NO[i] > 0.5) & kept[level[i]][cand]
+        # float32 rounding decides photons within 1e-4 of the edge: E lies between the sums
+        # without and with them.
+        lo, hi = (phi[cand[take & (d2 <= r2 * (1 + e))]].sum() * weight[level[i]] * 4 / 3 /
+                  (math.pi * r2) for e in (-1e-4, 1e-4))
+        read[t] = (take & (d2 <= r2)).sum()
+        assert lo * (1 - 2e-5) - 1e-9 <= E[i] <= hi * (1 + 2e-5) + 1e-9, (i, level[i], E[i], lo, hi)
+    dense = level[pick] > 0
+    # A dense point's ball holds about 2k to 8k photons of its level where the density is
+    # even across its cell of 2r; the count averages over the cell, so near the peak (the
+    # light's height is 1.4 r) some hold more: up to 13k at this seed, 17k at 100 K paths.
+    assert read[dense].max() <= 2 * DENSE_FACTOR * k, read[dense].max()
+    assert np.median(read[dense]) >= 1.5 * k
+
+
+def test_dense_cache_points_estimate_the_disk_average_under_a_point_light(monkeypatch):
+    """Thinning is Russian roulette on photons, so a thinned estimate's expectation is the
+    fixed-radius one's. (1) Every point's estimate within 5.5σ of E averaged over its disk
+    of radius r, here from I h / (ρ² + h²)^{3/2}, σ its photon count's Poisson noise
+    (equal-flux photons: the plane's photons all arrive straight from the light). (2) Given
+    the photons, the sum of the thinned estimates over a level's points against the sum of
+    the unthinned ones (every photon read), within 4.5σ of the thinning's own noise: photon
+    j enters that sum with weight a_j (the points whose ball holds it) and is kept with
+    probability 1/w, so Var = Σ a_j² (w - 1)."""
+    from scipy.spatial import cKDTree
+    from conftest import point_over_plane
+    import pmint.estimators as est
+    I, h, paths = 10.0, 1.0, 100_000
+    photons, grid, p, n_o, r, k = _cache_inputs(point_over_plane(I, h, 0.5), paths, 7)
+    level = est.dense_levels(p, r, k, 4)
+    E = np.asarray(est.cache_irradiance(photons, grid, p, n_o, r, k, 4)[0], dtype=np.float64)
+    P = _np3(p)
+    rho, phi = np.meshgrid((np.arange(48) + 0.5) / 48 * r, np.arange(48) / 48 * 2 * math.pi)
+    w = (rho / rho.sum()).ravel()
+    x = P[:, :1] + (rho * np.cos(phi)).ravel()
+    y = P[:, 1:2] + (rho * np.sin(phi)).ravel()
+    E_avg = (I * h / (x * x + y * y + h * h) ** 1.5 * w).sum(1)
+    # Photons carry 4πI / paths; a point reads 3/4 (not cache points) / 4^j of those in its disk.
+    count = E_avg * math.pi * r * r * paths / (4 * math.pi * I) * 0.75 / 4.0 ** level
+    ok = (np.abs(P[:, :2]).max(1) < 50 - 2 * r) & (count > 30)
+    z = (E / E_avg - 1) * np.sqrt(count)
+    assert ok.sum() > 5000 and (ok & (level >= 2)).sum() > 500
+    assert np.abs(z[ok]).max() < 5.5, np.abs(z[ok]).max()
+
+    monkeypatch.setattr(est, "DENSE_FACTOR", float("inf"))
+    assert not est.dense_levels(p, r, k, 4).any()
+    E_all = np.asarray(est.cache_irradiance(photons, grid, p, n_o, r, k, 4)[0], dtype=np.float64)
+    n = len(photons)
+    j = dr.arange(mi.UInt32, n)
+    free = ~np.asarray(est._is_cache_point(j, 4))
+    X, phi_j = _np3(photons.position), np.asarray(photons.flux[0], dtype=np.float64)
+    tree, rng = cKDTree(X), np.random.default_rng(1)
+    for lv in range(1, level.max() + 1):
+        pts = np.flatnonzero(level == lv)
+        pts = rng.choice(pts, min(400, len(pts)), replace=False)
+        kept = free & np.asarray(est._kept_at_level(j, lv))
+        wl = free.sum() / kept.sum()
+        a = np.zeros(n)
+        for i in pts:
+            c = np.array(tree.query_ball_point(P[i], r), dtype=np.int64)
+            a[c[free[c]]] += phi_j[c[free[c]]] * 4 / 3 / (math.pi * r * r)
+        sd = math.sqrt((a * a).sum() * (wl - 1))
+        d = E[pts].sum() - E_all[pts].sum()
+        assert abs(d) < 4.5 * sd, (lv, d / sd)
+
+
+def test_cache_points_at_mean_density_read_every_photon():
+    """The Cornell box's photons (mean density within a factor ~3) meet no thinning: the
+    irradiance cache is the one fixed-radius pass, as before dense levels existed."""
+    from pmint.estimators import dense_levels
+    _, _, p, _, r, k = _cache_inputs(load_scene("cornell-box", res=8), 100_000, 2)
+    assert not dense_levels(p, r, k, 4).any()
 
 
 def test_second_render_compiles_no_kernel():

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from .tracing.records import (decode_flux, encode_flux, flux_scale_for, oct_decode, oct_encode,
                               position_key, unpack_depth, unpack_normal)
@@ -267,13 +268,160 @@ def _is_cache_point(j, stride: int):
     return (h % stride) == 0
 
 
+#: Where the fixed radius holds more than DENSE_FACTOR times the k photons it holds at the
+#: mean density, a cache point's estimate reads a thinned-out photon set (``dense_levels``).
+DENSE_FACTOR = 8.0
+#: Thinning levels: level j keeps one photon in 4^j, j <= DENSE_LEVELS (4^8 = 65536).
+DENSE_LEVELS = 8
+
+
+def _kept_at_level(j, level: int):
+    """A photon index's pseudo-random membership of thinning level ``level`` (probability
+    4^-level, nested: level + 1 keeps a subset of level), independent of ``_is_cache_point``
+    (other multipliers, high bits)."""
+    if not 1 <= level <= 16:
+        raise ValueError(f"_kept_at_level(): `level` must be in 1..16, got {level!r}")
+    h = mi.UInt32(j) * 0x2C1B3C6D
+    h = (h ^ (h >> 15)) * 0x297A2D39
+    h ^= h >> 16
+    return (h >> (32 - 2 * level)) == 0
+
+
+def _to_uint32(a) -> mi.UInt32:
+    """A numpy integer array as ``mi.UInt32`` in 64-byte aligned memory. Dr.Jit maps numpy
+    memory without a copy and compiles a kernel's loads with the alignment it finds there,
+    so arrays at other offsets of numpy's heap gave the same kernel other IR (a kernel
+    compiled again in the next render)."""
+    a = np.asarray(a, dtype=np.uint32).reshape(-1)
+    buf = np.empty(a.size + 16, dtype=np.uint32)
+    off = (-buf.ctypes.data % 64) // 4
+    out = buf[off:off + a.size]
+    out[...] = a
+    return mi.UInt32(out)
+
+
+def dense_levels(p, r: float, k: int, stride: int):
+    """Thinning level j of each cache point ``p``: its irradiance estimate reads one photon
+    in 4^j, weighted by the inverse of the fraction kept (numpy int array).
+
+    The fixed radius r holds about k photons at the scene's mean density; where photons
+    crowd (under a small lamp, in a lampshade, at a caustic's focus) it holds hundreds of
+    times as many, and the precompute's cost is the photons its balls hold (a lamp in a
+    shade: 29 s of a 30 s render). A point counts the cache points c in its cell of side 2r
+    (the larger count of two grids offset by half a cell, so that a point near a face sees
+    the density beside it): on a plane through the cell they estimate n̂ = c (stride - 1) π / 4
+    photons in its ball, and j is the least level with n̂ / 4^j <= DENSE_FACTOR k. So points
+    up to DENSE_FACTOR times the mean density read every photon, and a dense point's ball
+    still holds about 2k to 8k photons. Thinning is Russian roulette on photons: the
+    estimate's expectation is the fixed-radius estimate's, its blur the same; only its
+    variance grows, where photons are plentiful. The level comes from the cache points, the
+    thinned-out subset that estimates no irradiance, so it is independent of the photons
+    counted at it.
+    """
+    P = [np.asarray(c, dtype=np.float32) for c in (p.x, p.y, p.z)]
+    if len(P[0]) == 0:
+        return np.zeros(0, dtype=np.int64)
+    P = [a - a.min() for a in P]
+    c = 0
+    for shift in (0.0, 0.5):
+        cell = [np.floor(a * np.float32(0.5 / r) + np.float32(shift)).astype(np.int64)
+                for a in P]
+        dims = [int(ci.max()) + 1 for ci in cell]
+        cells = dims[0] * dims[1] * dims[2]
+        if cells < 2 ** 62:
+            key = (cell[0] * dims[1] + cell[1]) * dims[2] + cell[2]
+        else:   # (a radius tiny against the points' extent)
+            key = np.stack(cell, 1)
+        if cells <= max(4 * len(P[0]), 1 << 22):
+            c = np.maximum(c, np.bincount(key, minlength=cells)[key])
+        else:
+            _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True,
+                                           axis=0 if key.ndim == 2 else None)
+            c = np.maximum(c, counts[inverse.reshape(-1)])
+    n_hat = c * (stride - 1) * np.pi / 4.0
+    level = np.ceil(np.log(np.maximum(n_hat / (DENSE_FACTOR * k), 1.0)) / np.log(4.0))
+    return np.clip(level, 0, DENSE_LEVELS).astype(np.int64)
+
+
+def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int) -> mi.Spectrum:
+    """E at cache points ``p`` (normals ``n_o``) from the photons within r on the same side
+    and surface that are not cache points, each point reading the photon set of its
+    ``dense_levels`` level. ``photons`` are in the order of ``grid`` (index-free)."""
+    from .search.grid import HashGrid
+
+    level = dense_levels(p, r, k, stride)
+
+    def irradiance_at(q, n_q, grid_l, pm_l, weight, all_photons):
+        # pm_l: photons in grid_l's order (fn's j is a sorted position). ``all_photons``:
+        # pm_l is the map, whose cache points are skipped here; else a thinned-out copy that
+        # holds none. Opaque, as the weight: every level runs the same kernel, so a render
+        # that meets its first dense level compiles none.
+        skip_cache = dr.opaque(mi.Bool, all_photons)
+
+        def irradiance(j, d2, mask):
+            wi = pm_l.gather_wi(j, mask)
+            nj = pm_l.gather_normal(j, mask)
+            ok = mask & (dr.dot(wi, n_q) > 0) & (dr.dot(nj, n_q) > 0.5)
+            # Only the photons that are not cache points (scaled by stride/(stride-1) below).
+            # Counting them biased both ways: a point's own photon added +1/k to every
+            # estimate, and a lookup that averages the points it finds near a query sees, on
+            # average, one point fewer near each than a typical point has (conditioning on
+            # finding >= 1), which took about -0.6/k (measured +1.5 % and, without the first,
+            # -2 % on the albedo-1 sphere furnace, tests/test_stiff.py). Cache points and the
+            # photons that estimate their irradiance are then disjoint subsets (a thinning),
+            # so neither bias remains.
+            ok &= ~(skip_cache & _is_cache_point(j, stride))
+            return dr.select(ok, pm_l.gather_flux(j, ok), 0.0)
+
+        acc, _ = grid_l.range_query(q, r, irradiance, mi.Spectrum(0.0))
+        scale = weight * stride / (stride - 1) if stride > 1 else weight
+        # Opaque: the levels a render meets (and so their weights) change with the seed.
+        return mi.Spectrum(acc * dr.opaque(mi.Float, scale) /
+                           (dr.pi * dr.square(dr.opaque(mi.Float, r))))
+
+    n, m = len(photons), dr.width(p)
+    E = dr.zeros(mi.Spectrum, m)
+    dr.make_opaque(E)   # (the first level's scatter into a literal compiled a kernel of its own)
+    if level.any():
+        j_all = dr.arange(mi.UInt32, n)
+        free = ~_is_cache_point(j_all, stride)
+        n_free = int(dr.count(free)[0])
+    for lv in range(int(level.max()) + 1):
+        at = np.flatnonzero(level == lv)
+        if len(at) == 0:
+            continue
+        if len(at) == 1:
+            at = np.repeat(at, 2)   # no width-1 (broadcast) kernel variants
+        sel = _to_uint32(at)
+        grid_l, pm_l, weight = grid, photons, 1.0
+        if lv > 0:
+            # One photon in 4^lv that is not a cache point, in a grid of cells r (a query's
+            # box spans 3 per axis; cells of 2r, as the map's, measured 1.6x slower, of 0.7r
+            # and 1.4r 1.3x and 1.4x). Weighted by the fraction the hash kept of this map
+            # (4^-lv within its binomial noise, which at 50 K photons and level 3 is 4 %).
+            pm_l = photons.select(_kept_at_level(j_all, lv) & free)
+            if len(pm_l) == 0:   # (a tiny map: read every photon)
+                grid_l, pm_l = grid, photons
+            else:
+                weight = n_free / len(pm_l)
+                grid_l = HashGrid(pm_l.position, r, index=False)
+                pm_l = pm_l.in_grid_order(grid_l)
+        E_l = irradiance_at(dr.gather(mi.Point3f, p, sel), dr.gather(mi.Normal3f, n_o, sel),
+                            grid_l, pm_l, weight, pm_l is photons)
+        dr.scatter(E, E_l, sel)
+        dr.eval(E)
+        del grid_l, pm_l
+    return E
+
+
 def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
                           stride: int = 4, points_per_lookup: int = 8) -> IrradianceCache | None:
     """Irradiance at every stride-th photon from the photons on the same side and surface.
 
     The estimate uses the fixed radius that holds k photons at the scene's mean photon
     density (capped at r_max): one grid pass; a k-NN search per point cost ~10x more
-    and the final gather averages the difference away.
+    and the final gather averages the difference away. Where photons crowd far above the
+    mean density, points read a thinned-out photon set (``dense_levels``).
     """
     from .search.grid import HashGrid
 
@@ -286,27 +434,11 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     idx = dr.compress(_is_cache_point(dr.arange(mi.UInt32, n), stride))
     p = dr.gather(mi.Point3f, photons.position, idx)
     n_o = photons.gather_normal(idx)
-    r = min(r_max, density_radius(n, area, k, factor=1.0) or r_max)
-
-    def irradiance(j, d2, mask):
-        wi = photons.gather_wi(j, mask)
-        nj = photons.gather_normal(j, mask)
-        ok = mask & (dr.dot(wi, n_o) > 0) & (dr.dot(nj, n_o) > 0.5)
-        # Only the photons that are not cache points (scaled by stride/(stride-1) below).
-        # Counting them biased both ways: a point's own photon added +1/k to every estimate,
-        # and a lookup that averages the points it finds near a query sees, on average, one
-        # point fewer near each than a typical point has (conditioning on finding >= 1), which
-        # took about -0.6/k (measured +1.5 % and, without the first, -2 % on the albedo-1
-        # sphere furnace, tests/test_stiff.py). Cache points and the photons that estimate
-        # their irradiance are then disjoint subsets (a thinning), so neither bias remains.
-        ok &= ~_is_cache_point(j, stride)
-        return dr.select(ok, photons.gather_flux(j, ok), 0.0)
-
-    acc, _ = grid.range_query(p, r, irradiance, mi.Spectrum(0.0))
-    scale = stride / (stride - 1) if stride > 1 else 1.0
-    E = mi.Spectrum(acc * scale / (dr.pi * dr.square(dr.opaque(mi.Float, r))))
-    dr.eval(p, n_o, E)
+    dr.eval(p, n_o)
     m = dr.width(idx)
+    r = min(r_max, density_radius(n, area, k, factor=1.0) or r_max)
+    E = cache_irradiance(photons, grid, p, n_o, r, k, stride)
+    dr.eval(p, n_o, E)
     radius = density_radius(m, area, points_per_lookup, factor=1.0) or r_max
     radius = min(radius, r_max)
     # The cache in grid order, its grid index-free: a lookup reads a cell's points, normals

@@ -138,7 +138,9 @@ class PhotonMapper(mi.SamplingIntegrator):
          once at every 4th photon (Christensen 1999; Jensen 2001, §7.3), a gather ray
          averages the few values near its hit and multiplies by the diffuse albedo there;
          exact for Lambertian surfaces, so hits on BSDFs with glossy lobes (and hits with
-         no cached point near) use ``radius``. ``radius``: the fixed radius that holds
+         no cached point near) use ``radius``. Where photons crowd more than 8x the mean
+         density, a cache point reads a hash-chosen 1 in 4^j of them, weighted back (same
+         expectation; estimators.dense_levels). ``radius``: the fixed radius that holds
          ``lookup_size``/4 photons at the scene's mean photon density (capped by the lookup
          radius; one grid pass; half the k-NN radius, so half its blur at edges, the
          gather averaging the noise). Camera vertices always use the k nearest.
