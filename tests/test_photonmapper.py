@@ -369,8 +369,8 @@ def _np3(v):
 
 def test_dense_cache_points_read_thinned_photons_exactly():
     """Where photons crowd (a point light 1 above a plane: 1600x the mean density under it),
-    the irradiance cache's points read one photon in 4^j (estimators.dense_levels), weighted
-    by the inverse of the fraction kept: against a brute-force sum over the same photons (not cache points, kept at the
+    the irradiance cache's points read one photon in 4^j (estimators.dense_levels), scaled
+    by the map's photon count over the count read: against a brute-force sum over the same photons (not cache points, kept at the
     point's level, same side, normal within 60°), and with levels that bound the photons
     a point reads (the precompute's cost: a lamp in a shade took 29 s of a 30 s render)."""
     from scipy.spatial import cKDTree
@@ -389,9 +389,10 @@ def test_dense_cache_points_read_thinned_photons_exactly():
     j = dr.arange(mi.UInt32, n)
     free = ~np.asarray(_is_cache_point(j, 4))
     kept = [free] + [free & np.asarray(_kept_at_level(j, lv)) for lv in range(1, level.max() + 1)]
-    # Weighted by the inverse of the fraction kept (4^-j within binomial noise).
-    weight = [free.sum() / kl.sum() for kl in kept]
-    assert np.allclose(weight, 4.0 ** np.arange(len(kept)), rtol=0.1)
+    # Scaled by the map's photon count over the count of the photons read (a level keeps
+    # 4^-j of the free photons within binomial noise; 3/4 of all are free, within 0.5 %).
+    scale = [n / kl.sum() for kl in kept]
+    assert np.allclose(scale, 4.0 / 3.0 * 4.0 ** np.arange(len(kept)), rtol=0.1)
     P, NO = _np3(p), _np3(n_o)
     r2 = np.float64(np.float32(r)) ** 2
     rng = np.random.default_rng(0)
@@ -405,7 +406,7 @@ def test_dense_cache_points_read_thinned_photons_exactly():
         take = (WI[cand] @ NO[i] > 0) & (N[cand] @ NO[i] > 0.5) & kept[level[i]][cand]
         # float32 rounding decides photons within 1e-4 of the edge: E lies between the sums
         # without and with them.
-        lo, hi = (phi[cand[take & (d2 <= r2 * (1 + e))]].sum() * weight[level[i]] * 4 / 3 /
+        lo, hi = (phi[cand[take & (d2 <= r2 * (1 + e))]].sum() * scale[level[i]] /
                   (math.pi * r2) for e in (-1e-4, 1e-4))
         read[t] = (take & (d2 <= r2)).sum()
         assert lo * (1 - 2e-5) - 1e-9 <= E[i] <= hi * (1 + 2e-5) + 1e-9, (i, level[i], E[i], lo, hi)
@@ -462,7 +463,7 @@ def test_dense_cache_points_estimate_the_disk_average_under_a_point_light(monkey
         a = np.zeros(n)
         for i in pts:
             c = np.array(tree.query_ball_point(P[i], r), dtype=np.int64)
-            a[c[free[c]]] += phi_j[c[free[c]]] * 4 / 3 / (math.pi * r * r)
+            a[c[free[c]]] += phi_j[c[free[c]]] * n / free.sum() / (math.pi * r * r)
         sd = math.sqrt((a * a).sum() * (wl - 1))
         d = E[pts].sum() - E_all[pts].sum()
         assert abs(d) < 4.5 * sd, (lv, d / sd)

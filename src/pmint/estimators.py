@@ -302,7 +302,7 @@ def _to_uint32(a) -> mi.UInt32:
 
 def dense_levels(p, r: float, k: int, stride: int):
     """Thinning level j of each cache point ``p``: its irradiance estimate reads one photon
-    in 4^j, weighted by the inverse of the fraction kept (numpy int array).
+    in 4^j, scaled up by the fraction kept (numpy int array).
 
     The fixed radius r holds about k photons at the scene's mean density; where photons
     crowd (under a small lamp, in a lampshade, at a caustic's focus) it holds hundreds of
@@ -351,18 +351,19 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int) -> mi
 
     level = dense_levels(p, r, k, stride)
 
-    def irradiance_at(q, n_q, grid_l, pm_l, weight, all_photons):
+    def irradiance_at(q, n_q, grid_l, pm_l, scale, all_photons):
         # pm_l: photons in grid_l's order (fn's j is a sorted position). ``all_photons``:
         # pm_l is the map, whose cache points are skipped here; else a thinned-out copy that
-        # holds none. Opaque, as the weight: every level runs the same kernel, so a render
-        # that meets its first dense level compiles none.
+        # holds none. ``scale``: the map's photon count over the count of those read. Opaque,
+        # as the scale: every level runs the same kernel, so a render that meets its first
+        # dense level compiles none.
         skip_cache = dr.opaque(mi.Bool, all_photons)
 
         def irradiance(j, d2, mask):
             wi = pm_l.gather_wi(j, mask)
             nj = pm_l.gather_normal(j, mask)
             ok = mask & (dr.dot(wi, n_q) > 0) & (dr.dot(nj, n_q) > 0.5)
-            # Only the photons that are not cache points (scaled by stride/(stride-1) below).
+            # Only the photons that are not cache points (scaled by n / their count below).
             # Counting them biased both ways: a point's own photon added +1/k to every
             # estimate, and a lookup that averages the points it finds near a query sees, on
             # average, one point fewer near each than a typical point has (conditioning on
@@ -374,18 +375,19 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int) -> mi
             return dr.select(ok, pm_l.gather_flux(j, ok), 0.0)
 
         acc, _ = grid_l.range_query(q, r, irradiance, mi.Spectrum(0.0))
-        scale = weight * stride / (stride - 1) if stride > 1 else weight
-        # Opaque: the levels a render meets (and so their weights) change with the seed.
         return mi.Spectrum(acc * dr.opaque(mi.Float, scale) /
                            (dr.pi * dr.square(dr.opaque(mi.Float, r))))
 
     n, m = len(photons), dr.width(p)
     E = dr.zeros(mi.Spectrum, m)
     dr.make_opaque(E)   # (the first level's scatter into a literal compiled a kernel of its own)
-    if level.any():
-        j_all = dr.arange(mi.UInt32, n)
-        free = ~_is_cache_point(j_all, stride)
-        n_free = int(dr.count(free)[0])
+    j_all = dr.arange(mi.UInt32, n)
+    free = ~_is_cache_point(j_all, stride)
+    # The photons read are scaled up by n over their count: the count the hash chose in this
+    # map, not its mean (stride - 1) / stride, from which it strays by its binomial noise
+    # (-0.48 % of E at 49 K photons of a point light over a plane: a bias that the seed does
+    # not average away, as the hash of indices 0..n-1 is the same in every render).
+    n_free = int(dr.count(free)[0])
     for lv in range(int(level.max()) + 1):
         at = np.flatnonzero(level == lv)
         if len(at) == 0:
@@ -393,21 +395,21 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int) -> mi
         if len(at) == 1:
             at = np.repeat(at, 2)   # no width-1 (broadcast) kernel variants
         sel = _to_uint32(at)
-        grid_l, pm_l, weight = grid, photons, 1.0
+        grid_l, pm_l, n_read = grid, photons, n_free
         if lv > 0:
             # One photon in 4^lv that is not a cache point, in a grid of cells r (a query's
             # box spans 3 per axis; cells of 2r, as the map's, measured 1.6x slower, of 0.7r
             # and 1.4r 1.3x and 1.4x). Weighted by the fraction the hash kept of this map
-            # (4^-lv within its binomial noise, which at 50 K photons and level 3 is 4 %).
+            # (4^-lv within its binomial noise, 4 % at 50 K photons and level 3).
             pm_l = photons.select(_kept_at_level(j_all, lv) & free)
             if len(pm_l) == 0:   # (a tiny map: read every photon)
                 grid_l, pm_l = grid, photons
             else:
-                weight = n_free / len(pm_l)
+                n_read = len(pm_l)
                 grid_l = HashGrid(pm_l.position, r, index=False)
                 pm_l = pm_l.in_grid_order(grid_l)
         E_l = irradiance_at(dr.gather(mi.Point3f, p, sel), dr.gather(mi.Normal3f, n_o, sel),
-                            grid_l, pm_l, weight, pm_l is photons)
+                            grid_l, pm_l, n / max(n_read, 1), pm_l is photons)
         dr.scatter(E, E_l, sel)
         dr.eval(E)
         del grid_l, pm_l
