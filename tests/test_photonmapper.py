@@ -477,6 +477,36 @@ def test_cache_points_at_mean_density_read_every_photon():
     assert not dense_levels(p, r, k, 4).any()
 
 
+def test_cache_irradiance_of_no_point_and_of_a_tiny_map():
+    """No cache point gives an empty result; in a map of 6 photons at one spot, under 40
+    cache points (dense against k = 1: level 2) the level keeps photon 1 (read, scaled 6x),
+    under 160 (level 3) none (then every photon that is not a cache point is read)."""
+    from conftest import point_over_plane
+    import pmint.estimators as est
+    from pmint.search.grid import HashGrid
+    photons, grid, p, n_o, r, k = _cache_inputs(point_over_plane(10.0, 1.0, 0.5), 2_000, 1)
+    assert dr.width(est.cache_irradiance(photons, grid, mi.Point3f(), mi.Normal3f(), r, k, 4)) == 0
+    branches = set()
+    size = 6
+    for m in (40, 160):
+        few = photons.take(dr.arange(mi.UInt32, size))
+        few.position = dr.zeros(mi.Point3f, size)
+        g = HashGrid(few.position, 2 * r, index=False)
+        few = few.in_grid_order(g)
+        q, n_q = dr.zeros(mi.Point3f, m), mi.Normal3f(0.0, 0.0, 1.0) + dr.zeros(mi.Normal3f, m)
+        level = est.dense_levels(q, r, 1, 4)
+        assert (level == level[0]).all() and level[0] == (2 if m == 40 else 3)
+        j = dr.arange(mi.UInt32, size)
+        read = ~np.asarray(est._is_cache_point(j, 4))
+        kept = read & np.asarray(est._kept_at_level(j, int(level[0])))
+        branches.add(bool(kept.any()))
+        read = kept if kept.any() else read
+        E = np.asarray(est.cache_irradiance(few, g, q, n_q, r, 1, 4)[0])
+        ref = np.asarray(few.flux[0])[read].sum() * size / read.sum() / (math.pi * r * r)
+        np.testing.assert_allclose(E, ref, rtol=1e-5)
+    assert branches == {True, False}
+
+
 def test_second_render_compiles_no_kernel():
     """A second render (another seed: other photon counts, cache sizes, irradiance scale and
     walk lengths; other spp: other batch widths) reuses every kernel of the first, on a scene

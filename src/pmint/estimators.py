@@ -379,6 +379,8 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int) -> mi
                            (dr.pi * dr.square(dr.opaque(mi.Float, r))))
 
     n, m = len(photons), dr.width(p)
+    if m == 0:
+        return dr.zeros(mi.Spectrum, 0)
     E = dr.zeros(mi.Spectrum, m)
     dr.make_opaque(E)   # (the first level's scatter into a literal compiled a kernel of its own)
     j_all = dr.arange(mi.UInt32, n)
