@@ -24,6 +24,7 @@ import numpy as np
 from .tracing.records import (decode_flux, encode_flux, flux_scale_for, oct_decode, oct_encode,
                               position_key, unpack_depth, unpack_normal)
 from .tracing.transport import diffuse_only, has_smooth_transmission
+from .util import uint32_from_numpy
 
 KERNELS = ("box", "cone", "epanechnikov")
 _KERNEL_AREA = {"box": 1.0, "cone": 1.0 / 3.0, "epanechnikov": 0.5}
@@ -287,19 +288,6 @@ def _kept_at_level(j, level: int):
     return (h >> (32 - 2 * level)) == 0
 
 
-def _to_uint32(a) -> mi.UInt32:
-    """A numpy integer array as ``mi.UInt32`` in 64-byte aligned memory. Dr.Jit maps numpy
-    memory without a copy and compiles a kernel's loads with the alignment it finds there,
-    so arrays at other offsets of numpy's heap gave the same kernel other IR (a kernel
-    compiled again in the next render)."""
-    a = np.asarray(a, dtype=np.uint32).reshape(-1)
-    buf = np.empty(a.size + 16, dtype=np.uint32)
-    off = (-buf.ctypes.data % 64) // 4
-    out = buf[off:off + a.size]
-    out[...] = a
-    return mi.UInt32(out)
-
-
 def dense_levels(p, r: float, k: int, stride: int):
     """Thinning level j of each cache point ``p``: its irradiance estimate reads one photon
     in 4^j, scaled up by the fraction kept (numpy int array).
@@ -396,7 +384,7 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int) -> mi
             continue
         if len(at) == 1:
             at = np.repeat(at, 2)   # no width-1 (broadcast) kernel variants
-        sel = _to_uint32(at)
+        sel = uint32_from_numpy(at)
         grid_l, pm_l, n_read = grid, photons, n_free
         if lv > 0:
             # One photon in 4^lv that is not a cache point, in a grid of cells r (a query's

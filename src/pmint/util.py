@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 
 def concat(arrays: list, copy: bool = False):
@@ -38,3 +39,16 @@ def channel_mean(s) -> mi.Float:
     for i in range(1, c):
         out = out + s[i]
     return out / c
+
+
+def uint32_from_numpy(a) -> mi.UInt32:
+    """A numpy integer array as ``mi.UInt32`` in 64-byte aligned memory. Dr.Jit maps numpy's
+    memory without a copy and compiles a kernel's loads with the alignment it finds there
+    (``align 1`` or ``align 32`` in the IR), so arrays at other offsets of numpy's heap gave
+    the same kernel another IR (a kernel compiled again in the next render)."""
+    a = np.asarray(a, dtype=np.uint32).reshape(-1)
+    buf = np.empty(a.size + 16, dtype=np.uint32)
+    off = (-buf.ctypes.data % 64) // 4
+    out = buf[off:off + a.size]
+    out[...] = a
+    return mi.UInt32(out)
