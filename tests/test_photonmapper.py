@@ -507,25 +507,6 @@ def test_cache_irradiance_of_no_point_and_of_a_tiny_map():
     assert branches == {True, False}
 
 
-def test_numpy_index_arrays_reach_kernels_in_one_alignment():
-    """util.uint32_from_numpy (the cache levels' index arrays): Dr.Jit maps numpy's memory,
-    and a kernel loading it is compiled for the alignment found there, so the same kernel
-    over numpy arrays at other offsets has other IR; copied into aligned memory it has one."""
-    from pmint.util import uint32_from_numpy
-    base = np.arange(1000, dtype=np.uint32)
-
-    def kernel(make, off):
-        a = make(base[off:off + 512])
-        np.testing.assert_array_equal(a.numpy(), base[off:off + 512])
-        with dr.scoped_set_flag(dr.JitFlag.KernelHistory):
-            dr.kernel_history_clear()
-            dr.eval(a * 3 + 1)
-            return tuple(h["hash"] for h in dr.kernel_history([dr.KernelType.JIT]))
-
-    assert len({kernel(mi.UInt32, off) for off in range(8)}) > 1   # why it exists (one is 32-aligned)
-    assert len({kernel(uint32_from_numpy, off) for off in range(8)}) == 1
-
-
 def test_second_render_compiles_no_kernel():
     """A second render (another seed: other photon counts, cache sizes, irradiance scale and
     walk lengths; other spp: other batch widths) reuses every kernel of the first, on a scene

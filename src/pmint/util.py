@@ -52,3 +52,16 @@ def uint32_from_numpy(a) -> mi.UInt32:
     out = buf[off:off + a.size]
     out[...] = a
     return mi.UInt32(out)
+
+
+def arange(start: int, stop: int, step: int = 1) -> mi.UInt32:
+    """``dr.arange(mi.UInt32, start, stop, step)`` with ``start`` and ``step`` opaque: Dr.Jit
+    bakes them into the kernels that compute the indices as literals, so a step that follows
+    a photon count (every n // 4096-th photon) compiled a kernel in each render where the
+    count crossed a multiple of 4096."""
+    if step < 1:
+        raise ValueError(f"arange(): `step` must be >= 1, got {step!r}")
+    count = max(0, -(-(stop - start) // step))
+    if count == 0:
+        return dr.zeros(mi.UInt32, 0)
+    return dr.arange(mi.UInt32, count) * dr.opaque(mi.UInt32, step) + dr.opaque(mi.UInt32, start)

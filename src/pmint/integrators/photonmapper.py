@@ -34,6 +34,7 @@ from ..tracing.rays import sample_emitter_visible, spawn_ray
 from ..tracing.transport import (has_null, has_smooth_transmission,
                                  intersect, sample_lobes, scene_lobes,
                                  SceneLobes)
+from ..util import arange
 from .common import (RNG, Film, accumulator, add_at, begin_render, compact, mis_power,
                      plain_seed, seed_hash)
 from .photonmapper_media import (beam_radiance, build_volume_map, point_radiance,
@@ -658,7 +659,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         per = max(self.direct_samples, self.glossy_samples, 1)
         step = max(1, MAX_LANES // per)
         for c0 in range(0, n, step):
-            c = dr.arange(mi.UInt32, c0, min(n, c0 + step))
+            c = arange(c0, min(n, c0 + step))   # (c0 opaque: more chunks, no new kernel)
             si_c = dr.gather(mi.SurfaceInteraction3f, si, c)
             m_c = dr.gather(mi.MediumPtr, medium, c) if self._media else None
             L = self.direct(scene, si_c, seed_hash(seed, c0, 1), m_c)

@@ -44,6 +44,7 @@ from ..estimators import _KERNEL_AREA, kernel_weight
 from ..search.beams import BeamGrid
 from ..search.grid import HashGrid
 from ..tracing.media import free_flight, phase_context, sample_emitter_medium
+from ..util import arange
 
 #: Ratio-tracking steps (tentative collisions) towards one photon at most: a photon farther
 #: gets the product so far, which overestimates Tr where the rest of the way is denser than
@@ -91,7 +92,7 @@ def build_volume_map(pv, k: int, r_max: float) -> VolumeMap | None:
     grid = HashGrid(pv.position, 2.0 * r_max, table_size=n, index=False)
     pv = pv.in_grid_order(grid)
     step = max(1, n // PILOT_QUERIES)
-    q = dr.gather(mi.Point3f, grid.points, dr.arange(mi.UInt32, 0, n, step))
+    q = dr.gather(mi.Point3f, grid.points, arange(0, n, step))
     pilot = HashGrid(grid.points, PILOT_CELL * r_max, table_size=n)
     r_p, c_p = pilot.knn(q, kk, r_max)
     rp = np.where(np.asarray(c_p) >= kk, np.asarray(r_p), np.inf)

@@ -42,6 +42,7 @@ from ..tracing.media import (after_surface, phase_context, sample_emitter_medium
                              spawn_from_medium, walk_to_event)
 from ..tracing.rays import spawn_ray
 from ..tracing.transport import sample_lobes
+from ..util import arange
 from .common import RNG, mis_power
 
 #: Automatic initial radius of the volume kernel: a ball that holds this many of one
@@ -85,7 +86,7 @@ def auto_volume_radius(scene: mi.Scene, photon_count: int, cap: float, max_depth
     from ..search.grid import HashGrid
     grid = HashGrid(pv.position, fallback, active=None)
     step = max(1, len(pv) // PILOT_QUERIES)
-    q = dr.gather(mi.Point3f, pv.position, dr.arange(mi.UInt32, 0, len(pv), step))
+    q = dr.gather(mi.Point3f, pv.position, arange(0, len(pv), step))
     # k + 1: the query is a photon itself. 2x first, then 4x and 8x for the lanes that did
     # not find k + 1 (the same exact k-NN): a pass visits every photon within its radius,
     # and one pass at 8x took 1.75 s for 4 K queries where the photons are sparser than the
