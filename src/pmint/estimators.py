@@ -370,7 +370,6 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int) -> mi
     if m == 0:
         return dr.zeros(mi.Spectrum, 0)
     E = dr.zeros(mi.Spectrum, m)
-    dr.make_opaque(E)   # (the first level's scatter into a literal compiled a kernel of its own)
     j_all = dr.arange(mi.UInt32, n)
     free = ~_is_cache_point(j_all, stride)
     # The photons read are scaled up by n over their count: the count the hash chose in this
