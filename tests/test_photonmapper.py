@@ -507,6 +507,30 @@ def test_cache_irradiance_of_no_point_and_of_a_tiny_map():
     assert branches == {True, False}
 
 
+def test_shading_in_chunks_covers_every_vertex_once(monkeypatch):
+    """PhotonMapper.shade runs a batch's vertices in chunks of MAX_LANES / samples lanes (the
+    first at a plain arange, later ones at opaque offsets: util.arange): with 8-lane chunks
+    over the hits of 101 rays, each vertex gets its own estimate back, once."""
+    import pmint.integrators.photonmapper as PM
+    scene = load_scene("cornell-box", res=8)
+    pm = mi.load_dict({"type": "photonmapper", "global_photons": 2_000, "caustic_photons": 0})
+    maps = pm.build_maps(scene, 0)
+    rng = np.random.default_rng(2)
+    o = mi.Point3f(0.0, 0.2, 0.0) + dr.zeros(mi.Point3f, 101)   # inside the box
+    d = dr.normalize(mi.Vector3f(*(mi.Float(rng.normal(size=101).astype(np.float32))
+                                   for _ in range(3))))
+    si = scene.ray_intersect(mi.Ray3f(o, d))
+    si = dr.gather(mi.SurfaceInteraction3f, si, dr.compress(si.is_valid()))   # (the open front)
+    assert dr.width(si.p) > 40
+    mark = lambda s: mi.Spectrum(s.p.x, s.p.y, s.p.z)   # noqa: E731
+    monkeypatch.setattr(pm, "direct", lambda scene, s, seed, medium=None: mark(s))
+    monkeypatch.setattr(pm, "estimate", lambda maps, which, s, *a, **k: dr.zeros(mi.Spectrum, dr.width(s.p)))
+    monkeypatch.setattr(pm, "final_gathering", lambda *a, **k: dr.zeros(mi.Spectrum, dr.width(a[2].p)))
+    monkeypatch.setattr(PM, "MAX_LANES", 8 * max(pm.direct_samples, pm.glossy_samples, 1))
+    out = pm.shade(scene, maps, si, 0)
+    np.testing.assert_array_equal(np.array(out), np.array(mark(si)))
+
+
 def test_second_render_compiles_no_kernel():
     """A second render (another seed: other photon counts, cache sizes, irradiance scale and
     walk lengths; other spp: other batch widths) reuses every kernel of the first, on a scene

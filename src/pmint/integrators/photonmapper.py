@@ -659,7 +659,9 @@ class PhotonMapper(mi.SamplingIntegrator):
         per = max(self.direct_samples, self.glossy_samples, 1)
         step = max(1, MAX_LANES // per)
         for c0 in range(0, n, step):
-            c = arange(c0, min(n, c0 + step))   # (c0 opaque: more chunks, no new kernel)
+            # The first chunk's plain arange lets Dr.Jit skip the gathers of si (an identity
+            # gather); later chunks' offsets are opaque (one set of kernels for all of them).
+            c = dr.arange(mi.UInt32, 0, min(n, step)) if c0 == 0 else arange(c0, min(n, c0 + step))
             si_c = dr.gather(mi.SurfaceInteraction3f, si, c)
             m_c = dr.gather(mi.MediumPtr, medium, c) if self._media else None
             L = self.direct(scene, si_c, seed_hash(seed, c0, 1), m_c)
