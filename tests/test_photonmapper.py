@@ -370,9 +370,10 @@ def _np3(v):
 def test_dense_cache_points_read_thinned_photons_exactly():
     """Where photons crowd (a point light 1 above a plane: 1600x the mean density under it),
     the irradiance cache's points read one photon in 4^j (estimators.dense_levels), scaled
-    by the map's photon count over the count read: against a brute-force sum over the same photons (not cache points, kept at the
-    point's level, same side, normal within 60°), and with levels that bound the photons
-    a point reads (the precompute's cost: a lamp in a shade took 29 s of a 30 s render)."""
+    by the map's photon count over the count read: against a brute-force sum over the same
+    photons (not cache points, kept at the point's level, same side, normal within 60°),
+    and with levels that bound the photons a point reads (the precompute's cost: a lamp in
+    a shade took 29 s of a 30 s render)."""
     from scipy.spatial import cKDTree
     from conftest import point_over_plane
     from pmint.estimators import (DENSE_FACTOR, _is_cache_point, _kept_at_level,
@@ -522,10 +523,15 @@ def test_shading_in_chunks_covers_every_vertex_once(monkeypatch):
     si = scene.ray_intersect(mi.Ray3f(o, d))
     si = dr.gather(mi.SurfaceInteraction3f, si, dr.compress(si.is_valid()))   # (the open front)
     assert dr.width(si.p) > 40
-    mark = lambda s: mi.Spectrum(s.p.x, s.p.y, s.p.z)   # noqa: E731
+    def mark(s):
+        return mi.Spectrum(s.p.x, s.p.y, s.p.z)
+
+    def zero(s):
+        return dr.zeros(mi.Spectrum, dr.width(s.p))
+
     monkeypatch.setattr(pm, "direct", lambda scene, s, seed, medium=None: mark(s))
-    monkeypatch.setattr(pm, "estimate", lambda maps, which, s, *a, **k: dr.zeros(mi.Spectrum, dr.width(s.p)))
-    monkeypatch.setattr(pm, "final_gathering", lambda *a, **k: dr.zeros(mi.Spectrum, dr.width(a[2].p)))
+    monkeypatch.setattr(pm, "estimate", lambda maps, which, s, *a, **k: zero(s))
+    monkeypatch.setattr(pm, "final_gathering", lambda scene, maps, s, *a, **k: zero(s))
     monkeypatch.setattr(PM, "MAX_LANES", 8 * max(pm.direct_samples, pm.glossy_samples, 1))
     out = pm.shade(scene, maps, si, 0)
     np.testing.assert_array_equal(np.array(out), np.array(mark(si)))
