@@ -761,9 +761,10 @@ class PhotonMapper(mi.SamplingIntegrator):
             medium = after_surface(si, wo, medium)
             dr.eval(medium)
         dr.eval(out, alive, w, next_ray, rng.pcg.state)
-        idx = dr.compress(alive)
+        idx, keep_w = compact(alive)   # (>= 2 lanes, a pad weighted 0: no broadcast kernels)
         if dr.width(idx) == 0:
             return out
+        w = dr.gather(type(w), w, idx) * keep_w
         # After a delta chain, emission is L S+ D light, which the caustic map holds.
         count_emission = maps.get("caustic_map") is None
 
@@ -773,7 +774,7 @@ class PhotonMapper(mi.SamplingIntegrator):
                 add_at(out, beta * self.gather_estimate(maps, si_d, si_d.bsdf().flags(), True),
                        lanes)
 
-            delta_chain_stages(scene, g(next_ray), g(w), idx, rng.take(idx), chain, False,
+            delta_chain_stages(scene, g(next_ray), w, idx, rng.take(idx), chain, False,
                                (lambda e, lanes: add_at(out, e, lanes)) if count_emission
                                else None, smooth_vertex)
         else:
@@ -790,7 +791,7 @@ class PhotonMapper(mi.SamplingIntegrator):
             def in_medium(depth, value, lanes):
                 add_at(out, value, lanes)
 
-            self.walk_delta_chain(scene, g(next_ray), g(w), idx, rng.take(idx), emitted, smooth,
+            self.walk_delta_chain(scene, g(next_ray), w, idx, rng.take(idx), emitted, smooth,
                                   max_depth=chain, medium=g(medium) if self._media else None,
                                   on_volume=in_medium, maps=maps,
                                   volume_limit=None if left is None else

@@ -761,6 +761,10 @@ class HashGrid:
                 lanes = dr.compress(sel)
                 if dr.width(lanes) == 0:
                     continue
+                if dr.width(lanes) == 1:
+                    # Twice: a one-lane input compiles broadcast variants of the pass's
+                    # kernels; the duplicate's scatters write the same values.
+                    lanes = mi.UInt32([lanes[0], lanes[0]])
                 g = lambda tp, v: dr.gather(tp, v, lanes)  # noqa: E731
                 args = (g(mi.Point3f, p), g(mi.Float, lo), g(mi.Float, hi), g(mi.UInt32, kk),
                         k_op)
