@@ -470,6 +470,59 @@ def test_dense_cache_points_estimate_the_disk_average_under_a_point_light(monkey
         assert abs(d) < 4.5 * sd, (lv, d / sd)
 
 
+def test_cache_irradiance_per_photon_depth_limit():
+    """Under max_depth the irradiance cache holds, beside E of all photons, E_m of the
+    photons of at most m segments for each limit a final-gather lookup asks for
+    (PhotonMapper.cache_limits): each E_m against a brute-force sum over the same photons
+    (not cache points, same side, normal within 60°, depth <= m), E itself and E_m of a
+    limit no photon reaches bit for bit the cache without limits, and the photonmapper
+    builds its cache with those limits."""
+    from scipy.spatial import cKDTree
+    from pmint.estimators import _is_cache_point, cache_irradiance
+    scene = load_scene("cornell-box", res=8)
+    photons, grid, p, n_o, r, k = _cache_inputs(scene, 60_000, 3)
+    limits = (1, 2, 3, 5, 1000)
+    E_all = cache_irradiance(photons, grid, p, n_o, r, k, 4)
+    out = cache_irradiance(photons, grid, p, n_o, r, k, 4, limits)
+    assert len(out) == len(limits) + 1
+    for c in range(3):
+        np.testing.assert_array_equal(np.asarray(out[0][c]), np.asarray(E_all[c]))
+        np.testing.assert_array_equal(np.asarray(out[-1][c]), np.asarray(E_all[c]))
+    out, limits = out[:-1], limits[:-1]
+    n = len(photons)
+    X, WI, N = _np3(photons.position), _np3(photons.wi), _np3(photons.normal)
+    phi = np.asarray(photons.flux[0], dtype=np.float64)
+    depth = np.asarray(photons.depth)
+    assert (depth > 5).sum() > 0.05 * n      # every limit leaves photons out
+    free = ~np.asarray(_is_cache_point(dr.arange(mi.UInt32, n), 4))
+    scale = n / free.sum()
+    P, NO = _np3(p), _np3(n_o)
+    r2 = np.float64(np.float32(r)) ** 2
+    tree = cKDTree(X)
+    pick = np.random.default_rng(0).choice(dr.width(p), 300, replace=False)
+    for m, E_m in zip(limits, out[1:]):
+        E_m = np.asarray(E_m[0], dtype=np.float64)
+        assert (E_m[pick] < np.asarray(E_all[0])[pick]).mean() > 0.5
+        for i in pick:
+            cand = np.array(tree.query_ball_point(P[i], 1.001 * r))
+            d2 = ((X[cand] - P[i]) ** 2).sum(1)
+            take = (WI[cand] @ NO[i] > 0) & (N[cand] @ NO[i] > 0.5) & free[cand] & \
+                (depth[cand] <= m)
+            lo, hi = (phi[cand[take & (d2 <= r2 * (1 + e))]].sum() * scale / (math.pi * r2)
+                      for e in (-1e-4, 1e-4))
+            assert lo * (1 - 2e-5) - 1e-9 <= E_m[i] <= hi * (1 + 2e-5) + 1e-9, (m, i, E_m[i], lo, hi)
+    with pytest.raises(ValueError, match="limits"):
+        cache_irradiance(photons, grid, p, n_o, r, k, 4, (0,))
+
+    pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000, "caustic_photons": 0,
+                       "max_depth": 6})
+    maps = pm.build_maps(scene, 1)
+    cache = maps["irradiance_cache"]
+    assert pm._limited and pm.stats["cache_limits"] == cache.limits
+    assert cache.limits == tuple(range(max(1, pm.limit_reach()), 5)) == (1, 2, 3, 4)
+    assert len(cache.limit_codes) == 4
+
+
 def test_cache_points_at_mean_density_read_every_photon():
     """The Cornell box's photons (mean density within a factor ~3) meet no thinning: the
     irradiance cache is the one fixed-radius pass, as before dense levels existed."""
@@ -647,7 +700,8 @@ def test_limit_reach_is_the_smallest_photon_depth_limit_the_shading_uses(monkeyp
 def test_a_max_depth_no_photon_reaches_limits_nothing():
     """max_depth 64 (the scenes' own) on the glass/mirror box: no stored photon is long
     enough for any estimate's limit to leave it out, so the render is the unlimited one
-    (irradiance cache, symbolic loops) and says so; max_depth 12 still limits."""
+    (irradiance cache, symbolic loops) and says so; max_depth 12 still limits (a cache of
+    per-limit irradiance, a kernel per bounce)."""
     scene = load_scene("cornell-box-spheres", res=16)
     pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000,
                        "caustic_photons": 20_000, "max_depth": 64})
@@ -661,4 +715,5 @@ def test_a_max_depth_no_photon_reaches_limits_nothing():
                        "caustic_photons": 20_000, "max_depth": 12})
     maps = pm.build_maps(scene, 1)
     assert pm._limited and not pm.chain_loops() and pm.segments_left(3) == 9
-    assert maps["irradiance_cache"] is None and "depth_limits" not in pm.stats["left_out"]
+    assert "depth_limits" not in pm.stats["left_out"]
+    assert maps["irradiance_cache"].limits == pm.cache_limits() == tuple(range(1, 11))

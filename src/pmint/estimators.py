@@ -242,14 +242,21 @@ class IrradianceCache:
     scale: object      # opaque mi.Float: the codes' scale (tracing/records.encode_flux)
     grid: object       # HashGrid over the points (index-free: the arrays are in its order)
     radius: float      # lookup radius (about `points_per_lookup` points at mean density)
+    #: Photon-depth limits m with an irradiance of their own: ``limit_codes[i]`` codes E from
+    #: the photons of at most ``limits[i]`` segments (max_depth's estimates), same scale.
+    limits: tuple = ()
+    limit_codes: tuple = ()
 
     @property
     def normal(self) -> mi.Normal3f:
         return oct_decode(self.normal_code, CACHE_NORMAL_BITS)
 
-    def irradiance(self, j, active=True) -> mi.Spectrum:
-        """E at cache points ``j`` (decoded)."""
-        code = dr.gather(type(self.irradiance_code), self.irradiance_code, j, active)
+    def irradiance(self, j, active=True, limit=None) -> mi.Spectrum:
+        """E at cache points ``j`` (decoded); ``limit``: of the photons of at most that many
+        segments (one of :attr:`limits`; None: of all)."""
+        codes = self.irradiance_code if limit is None else \
+            self.limit_codes[self.limits.index(limit)]
+        code = dr.gather(type(codes), codes, j, active)
         return decode_flux(code, self.scale)
 
 
@@ -331,13 +338,23 @@ def dense_levels(p, r: float, k: int, stride: int):
     return np.clip(level, 0, DENSE_LEVELS).astype(np.int64)
 
 
-def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int) -> mi.Spectrum:
+def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int, limits=()):
     """E at cache points ``p`` (normals ``n_o``) from the photons within r on the same side
     and surface that are not cache points, each point reading the photon set of its
-    ``dense_levels`` level. ``photons`` are in the order of ``grid`` (index-free)."""
+    ``dense_levels`` level. ``photons`` are in the order of ``grid`` (index-free).
+
+    ``limits``: photon-depth limits m (ints >= 1). Then the result is the list
+    ``[E, E_m1, E_m2, ...]``, E_m from the photons of at most m segments (the same photons
+    and weights otherwise, in the same pass): what an estimate under max_depth counts
+    (photon_term's ``depth_limit``). Without, E alone."""
     from .search.grid import HashGrid
 
     level = dense_levels(p, r, k, stride)
+    limits = tuple(int(m) for m in limits)
+    if any(m < 1 for m in limits):
+        raise ValueError(f"cache_irradiance(): photon-depth `limits` must be >= 1, got {limits}")
+    # Opaque: a render's limits change with max_depth, not the kernel (only their number).
+    lim_op = [dr.opaque(mi.UInt32, m) for m in limits]
 
     def irradiance_at(q, n_q, grid_l, pm_l, scale, all_photons):
         # pm_l: photons in grid_l's order (fn's j is a sorted position). ``all_photons``:
@@ -349,7 +366,8 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int) -> mi
 
         def irradiance(j, d2, mask):
             wi = pm_l.gather_wi(j, mask)
-            nj = pm_l.gather_normal(j, mask)
+            nd = pm_l.gather_nd(j, mask)
+            nj = unpack_normal(nd)
             ok = mask & (dr.dot(wi, n_q) > 0) & (dr.dot(nj, n_q) > 0.5)
             # Only the photons that are not cache points (scaled by n / their count below).
             # Counting them biased both ways: a point's own photon added +1/k to every
@@ -360,16 +378,22 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int) -> mi
             # photons that estimate their irradiance are then disjoint subsets (a thinning),
             # so neither bias remains.
             ok &= ~(skip_cache & _is_cache_point(j, stride))
-            return dr.select(ok, pm_l.gather_flux(j, ok), 0.0)
+            flux = dr.select(ok, pm_l.gather_flux(j, ok), 0.0)
+            if not limits:
+                return flux
+            depth = unpack_depth(nd)
+            return [flux] + [dr.select(depth <= m, flux, 0.0) for m in lim_op]
 
-        acc, _ = grid_l.range_query(q, r, irradiance, mi.Spectrum(0.0))
-        return mi.Spectrum(acc * dr.opaque(mi.Float, scale) /
-                           (dr.pi * dr.square(dr.opaque(mi.Float, r))))
+        init = mi.Spectrum(0.0) if not limits else [mi.Spectrum(0.0) for _ in range(len(limits) + 1)]
+        acc, _ = grid_l.range_query(q, r, irradiance, init)
+        norm = dr.opaque(mi.Float, scale) / (dr.pi * dr.square(dr.opaque(mi.Float, r)))
+        return mi.Spectrum(acc * norm) if not limits else [mi.Spectrum(a * norm) for a in acc]
 
     n, m = len(photons), dr.width(p)
     if m == 0:
-        return dr.zeros(mi.Spectrum, 0)
-    E = dr.zeros(mi.Spectrum, m)
+        return dr.zeros(mi.Spectrum, 0) if not limits else \
+            [dr.zeros(mi.Spectrum, 0) for _ in range(len(limits) + 1)]
+    E = [dr.zeros(mi.Spectrum, m) for _ in range(len(limits) + 1)]
     j_all = dr.arange(mi.UInt32, n)
     free = ~_is_cache_point(j_all, stride)
     # The photons read are scaled up by n over their count: the count the hash chose in this
@@ -399,20 +423,23 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int) -> mi
                 pm_l = pm_l.in_grid_order(grid_l)
         E_l = irradiance_at(dr.gather(mi.Point3f, p, sel), dr.gather(mi.Normal3f, n_o, sel),
                             grid_l, pm_l, n / max(n_read, 1), pm_l is photons)
-        dr.scatter(E, E_l, sel)
+        for E_i, E_li in zip(E, E_l if limits else [E_l]):
+            dr.scatter(E_i, E_li, sel)
         dr.eval(E)
         del grid_l, pm_l
-    return E
+    return E if limits else E[0]
 
 
 def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
-                          stride: int = 4, points_per_lookup: int = 8) -> IrradianceCache | None:
+                          stride: int = 4, points_per_lookup: int = 8,
+                          limits=()) -> IrradianceCache | None:
     """Irradiance at every stride-th photon from the photons on the same side and surface.
 
     The estimate uses the fixed radius that holds k photons at the scene's mean photon
     density (capped at r_max): one grid pass; a k-NN search per point cost ~10x more
     and the final gather averages the difference away. Where photons crowd far above the
-    mean density, points read a thinned-out photon set (``dense_levels``).
+    mean density, points read a thinned-out photon set (``dense_levels``). ``limits``:
+    photon-depth limits with an irradiance of their own (:attr:`IrradianceCache.limits`).
     """
     from .search.grid import HashGrid
 
@@ -428,32 +455,39 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     dr.eval(p, n_o)
     m = dr.width(idx)
     r = min(r_max, density_radius(n, area, k, factor=1.0) or r_max)
-    E = cache_irradiance(photons, grid, p, n_o, r, k, stride)
-    dr.eval(p, n_o, E)
+    limits = tuple(sorted({int(x) for x in limits}))
+    E = cache_irradiance(photons, grid, p, n_o, r, k, stride, limits)
+    E, E_lim = (E[0], E[1:]) if limits else (E, [])
+    dr.eval(p, n_o, E, E_lim)
     radius = density_radius(m, area, points_per_lookup, factor=1.0) or r_max
     radius = min(radius, r_max)
     # The cache in grid order, its grid index-free: a lookup reads a cell's points, normals
     # and irradiance from neighbouring memory, and the grid keeps no order (4 B per point less).
     grid = HashGrid(p, radius, index=False)
     E = dr.select(dr.isfinite(E), E, 0.0)   # (a code holds finite values only)
+    # (E_m <= E channel by channel: E's scale holds them too.)
     e_max = float(dr.max(dr.max(E, axis=0))[0]) if dr.size_v(mi.Spectrum) > 1 else 1.0
     # A literal scale would compile a lookup kernel per scale.
     scale = dr.opaque(mi.Float, flux_scale_for(e_max, headroom_bits=1))
-    e_code = encode_flux(E, scale, position_key(p))
-    code, e_code = grid.permute((oct_encode(n_o, CACHE_NORMAL_BITS), e_code))
-    dr.eval(code, e_code)
+    key = position_key(p)
+    codes = [encode_flux(x, scale, key)
+             for x in [E] + [dr.select(dr.isfinite(x), x, 0.0) for x in E_lim]]
+    code, *codes = grid.permute([oct_encode(n_o, CACHE_NORMAL_BITS)] + codes)
+    dr.eval(code, codes)
     grid.release_order()
-    return IrradianceCache(grid.points, code, e_code, scale, grid, radius)
+    return IrradianceCache(grid.points, code, codes[0], scale, grid, radius, limits,
+                           tuple(codes[1:]))
 
 
-def cache_lookup(cache: IrradianceCache, p, n_view, active=True):
+def cache_lookup(cache: IrradianceCache, p, n_view, active=True, limit=None):
     """(ΣE, count): the irradiance of the cache points within the lookup radius of ``p``
     whose normal is within ~45° of ``n_view``, in the order the queries come (one range
-    query: may run inside a symbolic loop)."""
+    query: may run inside a symbolic loop). ``limit``: the irradiance of the photons of at
+    most that many segments (one of ``cache.limits``; None: all)."""
     def average(j, d2, mask):
         nj = oct_decode(dr.gather(mi.UInt32, cache.normal_code, j, mask), CACHE_NORMAL_BITS)
         ok = mask & (dr.dot(nj, n_view) > 0.7)
-        return (dr.select(ok, cache.irradiance(j, ok), 0.0),
+        return (dr.select(ok, cache.irradiance(j, ok, limit), 0.0),
                 dr.select(ok, 1.0, 0.0))
 
     (E, w), _ = cache.grid.range_query(p, cache.radius, average,
@@ -461,8 +495,9 @@ def cache_lookup(cache: IrradianceCache, p, n_view, active=True):
     return E, w
 
 
-def cached_radiance(cache: IrradianceCache, si, bsdf, active=True):
-    """(ρ/π · E, found): diffuse outgoing radiance at si from the irradiance cache.
+def cached_radiance(cache: IrradianceCache, si, bsdf, active=True, limit=None):
+    """(ρ/π · E, found): diffuse outgoing radiance at si from the irradiance cache
+    (``limit``: of the photons of at most that many segments, :func:`cache_lookup`).
 
     ``found`` is false where no cached point lies within the lookup radius (sparse
     photons); callers must estimate those lanes otherwise, or the image darkens there.
@@ -482,7 +517,7 @@ def cached_radiance(cache: IrradianceCache, si, bsdf, active=True):
     g = lambda x: dr.gather(type(x), x, perm)  # noqa: E731
     p_s, n_s, act_s = g(p), g(n_view), g(act)
     dr.eval(p_s, n_s, act_s)   # read by every iteration of the query: stored, not re-gathered
-    E_s, w_s = cache_lookup(cache, p_s, n_s, act_s)
+    E_s, w_s = cache_lookup(cache, p_s, n_s, act_s, limit)
     E, w = dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
     dr.scatter(E, E_s, perm)
     dr.scatter(w, w_s, perm)

@@ -151,9 +151,11 @@ class PhotonMapper(mi.SamplingIntegrator):
        - Longest path in segments from the camera to the light, as in Mitsuba's
          ``path`` (2: direct light only); -1 is unlimited (Russian roulette ends photon
          paths, with a reported safety cap of 1024). A limit makes every estimate count
-         only photons short enough, so final gathering then skips the irradiance cache,
-         which mixes all depths, and the camera pass walks a kernel per bounce. Where no
-         stored photon is that long (at most ``max_depth`` - 2 ``max_specular_depth`` - 2
+         only photons short enough: the irradiance cache then also holds, per cache point,
+         E of the photons of at most m segments for each limit m a final-gather lookup
+         asks for (``cache_limits``: up to ``max_depth`` - 2, one accumulator each in its
+         precomputation), and the camera pass walks a kernel per bounce. Where no stored
+         photon is that long (at most ``max_depth`` - 2 ``max_specular_depth`` - 2
          segments: 46 at 64, which the project's scenes set), the limit leaves no path
          out and the render is the unlimited one (:attr:`stats` ``left_out``). (Default: -1)
      * - rr_depth
@@ -356,10 +358,13 @@ class PhotonMapper(mi.SamplingIntegrator):
                     f"photon has {deepest} segments, every estimate may count {reach}")
         maps["irradiance_cache"] = None
         if maps.get("global_map") is not None and self.final_gather and \
-                self.gather_lookup == "precomputed" and not self._limited:
+                self.gather_lookup == "precomputed":
+            # Under a limit, the cache holds E of every photon-depth limit a final-gather
+            # lookup may ask for (:meth:`cache_limits`) beside E of all photons.
+            limits = self.cache_limits() if self._limited else ()
             maps["irradiance_cache"] = precompute_irradiance(
                 maps["global_map"], maps["global_map_grid"], max(self.lookup_size // 4, 8),
-                maps["radius_global"], feat.smooth_area)
+                maps["radius_global"], feat.smooth_area, limits=limits)
         for name, why in left_out.items():
             log.info("photonmapper: no %s (%s)", name.replace("_", " "), why)
         self.stats = {
@@ -372,6 +377,8 @@ class PhotonMapper(mi.SamplingIntegrator):
             "caustic_paths": self.caustic_photons if maps.get("caustic_map") else 0,
             # Photon paths cut by the safety cap (max_depth -1) and non-finite records dropped.
             "paths_capped": capped, "photons_dropped": dropped,
+            # Photon-depth limits with an irradiance of their own in the cache (max_depth).
+            "cache_limits": maps["irradiance_cache"].limits if maps["irradiance_cache"] else (),
             "scene": feat,
         }
         return maps
@@ -577,6 +584,15 @@ class PhotonMapper(mi.SamplingIntegrator):
         unlimited ones (W = max_specular_depth <= max_depth - 1 then)."""
         return self.max_depth - self.camera_walk_depth() - self.max_specular_depth - 2
 
+    def cache_limits(self) -> tuple:
+        """The photon-depth limits under max_depth that final-gather lookups ask of the
+        irradiance cache: from :meth:`limit_reach` (the deepest camera vertex, its gather
+        hit, that hit's longest delta chain), at least 1, to ``max_depth - 2`` (a camera
+        ray's first hit and its gather ray). Not cut at the longest stored photon (a limit
+        at or above it is E of all photons, bit for bit): their number, which the
+        precomputation's kernel holds, then does not change with the seed."""
+        return tuple(range(max(1, self.limit_reach()), self.max_depth - 1))
+
     def camera_walk_depth(self) -> int:
         """Delta bounces a camera path follows: max_specular_depth, and no more than
         max_depth allows (a non-delta vertex needs one segment left for its light)."""
@@ -623,6 +639,15 @@ class PhotonMapper(mi.SamplingIntegrator):
     def gather_estimate(self, maps, si, flags, active, photon_depth=None):
         """Outgoing radiance (non-delta lobes) at final-gather hits from the global map."""
         cache = maps.get("irradiance_cache")
+        limit = None
+        if cache is not None and photon_depth is not None:
+            # Under max_depth, the cache's E of that limit (cache_limits: every limit a
+            # lookup asks for; at max_depth - 1, the photons' own, E of all photons; below 1
+            # no photon counts: the direct estimate's zero).
+            if photon_depth in cache.limits:
+                limit = photon_depth
+            elif photon_depth < self.max_depth - 1:
+                cache = None
         if cache is None:
             return self.estimate(maps, "global", si, active, gather=True, photon_depth=photon_depth)
         glossy = mi.has_flag(flags, mi.BSDFFlags.Glossy)
@@ -633,13 +658,14 @@ class PhotonMapper(mi.SamplingIntegrator):
             # ... and so do BSDFs with a null component (ρ would include the pass-through).
             glossy |= has_null(flags)
         dr.eval(si, active, glossy)
-        L, found = cached_radiance(cache, si, si.bsdf(), active & ~glossy)
+        L, found = cached_radiance(cache, si, si.bsdf(), active & ~glossy, limit)
         direct = active & ~found   # glossy or transmission lobes, or no cached point near
         dr.eval(L, direct)
         idx, keep_w = compact(direct)   # (>= 2 lanes: no broadcast variant of the kernels)
         if dr.width(idx):
             si_d = dr.gather(mi.SurfaceInteraction3f, si, idx)
-            L_d = self.estimate(maps, "global", si_d, True, gather=True)
+            L_d = self.estimate(maps, "global", si_d, True, gather=True,
+                                photon_depth=photon_depth)
             add_at(L, L_d * keep_w, idx)
             dr.eval(L)
         return L
