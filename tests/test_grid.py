@@ -685,3 +685,32 @@ def test_knn_every_list_length_matches_brute_force():
     gl = HashGrid(point3f(L), 0.25)
     for k in (3, 4, 7, 8, 16, 30):
         check_knn(gl, L, Ql, k, 0.5)
+
+
+def test_knn_one_lane_needing_a_count_pass_runs_two():
+    """A k-NN lane whose list is full of ties at r_k gets its count from a count pass; when
+    it is the only one (a query at the centre of six points at distance 1, k = 3, beside a
+    query without ties), its lane goes in twice (grid._no_single_lane), so no kernel runs
+    at width 1 (a broadcast variant, compiled the first time a seed leaves one such lane),
+    and the counts are still the brute force's."""
+    rng = np.random.default_rng(5)
+    axes = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]],
+                    dtype=np.float32)
+    far = (rng.random((500, 3)) * 2 + 3).astype(np.float32)
+    P = np.concatenate([axes, far])
+    Q = np.array([[0, 0, 0], [4, 4, 4]], dtype=np.float32)
+    grid = HashGrid(point3f(P), 1.0)
+    dr.kernel_history()
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        r, c = grid.knn(point3f(Q), 3, 1.5)
+        dr.eval(r, c)
+        hist = dr.kernel_history()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert float(r[0]) == 1.0 and int(c[0]) == 6
+    d2 = ((P[None] - Q[1:2, None]) ** 2).sum(-1)
+    kth = np.sort(d2[0])[2]
+    assert int(c[1]) == (d2[0] <= np.float32(r[1]) ** 2).sum() >= 3
+    assert abs(float(r[1]) ** 2 - kth) <= 1e-6 * kth
+    assert not [k for k in hist if k["type"] == dr.KernelType.JIT and k["size"] == 1]

@@ -200,6 +200,13 @@ def gather_interleaved(flat: mi.Float, perm: mi.UInt32, types) -> list:
     return out
 
 
+def _no_single_lane(lanes: mi.UInt32) -> mi.UInt32:
+    """Lane indices, one lane given twice: a one-lane input compiles broadcast variants of
+    the kernels it feeds (a k-NN pass, the count pass after it); the duplicate's scatters
+    write the same values."""
+    return mi.UInt32([lanes[0], lanes[0]]) if dr.width(lanes) == 1 else lanes
+
+
 def _tree_map(f, tree):
     """Apply ``f`` to every leaf of a tuple/list/dict/NamedTuple PyTree."""
     if isinstance(tree, tuple) and hasattr(tree, "_fields"):
@@ -761,10 +768,7 @@ class HashGrid:
                 lanes = dr.compress(sel)
                 if dr.width(lanes) == 0:
                     continue
-                if dr.width(lanes) == 1:
-                    # Twice: a one-lane input compiles broadcast variants of the pass's
-                    # kernels; the duplicate's scatters write the same values.
-                    lanes = mi.UInt32([lanes[0], lanes[0]])
+                lanes = _no_single_lane(lanes)
                 g = lambda tp, v: dr.gather(tp, v, lanes)  # noqa: E731
                 args = (g(mi.Point3f, p), g(mi.Float, lo), g(mi.Float, hi), g(mi.UInt32, kk),
                         k_op)
@@ -788,7 +792,7 @@ class HashGrid:
                 dr.scatter(done, mi.Bool(True), lanes, found)
             dr.eval(r_k, cnt, need_count, done, lo, hi, kk)
 
-        lanes = dr.compress(need_count)
+        lanes = _no_single_lane(dr.compress(need_count))
         if dr.width(lanes) > 0:
             c = self.count(dr.gather(mi.Point3f, p, lanes), dr.gather(mi.Float, r_k, lanes))
             dr.scatter(cnt, c, lanes)
