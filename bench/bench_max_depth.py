@@ -6,7 +6,9 @@ enough. Since 2026-12-24 the irradiance cache then holds E per photon-depth limi
 (``PhotonMapper.cache_limits``); before, final gathering fell back to a fixed-radius photon
 estimate per gather hit (what ``gather_lookup=radius`` still does, so it stands in for the
 old code here). Each configuration renders once untimed (kernel compilation), then
-``--repeats`` times taking turns; the medians of the per-turn ratios are printed.
+``--repeats`` times taking turns; the medians of the per-turn ratios are printed, then
+where one more render of each photonmapper configuration spends its kernel time (Dr.Jit's
+kernel history: launches, total, the ``--kernels`` largest).
 
     .venv/bin/python bench/bench_max_depth.py [--scenes cornell-box,pool] [--res 256]
                                               [--spp 4] [--max-depth 10] [--repeats 4]
@@ -45,6 +47,7 @@ def main():
     ap.add_argument("--spp", type=int, default=4, help="photonmapper camera samples per pixel")
     ap.add_argument("--max-depth", type=int, default=10)
     ap.add_argument("--repeats", type=int, default=4)
+    ap.add_argument("--kernels", type=int, default=3, help="largest kernels listed (0: none)")
     ap.add_argument("--variant", default="llvm_ad_rgb")
     a = ap.parse_args()
     mi.set_variant(a.variant)
@@ -74,6 +77,19 @@ def main():
               f"{'limited, ' + str(lim) + ' cache limits' if pm._limited else 'not limited'}); "
               f"path 1 spp {statistics.median(t['path']) * 1e3:.0f} ms: cache render = "
               f"{rel('cache', 'path'):.1f} path spp")
+        for k in ("cache", "radius") if a.kernels else ():
+            dr.kernel_history()
+            dr.set_flag(dr.JitFlag.KernelHistory, True)
+            try:
+                timed(scene, integ[k], spp[k], 99)
+                hist = dr.kernel_history()
+            finally:
+                dr.set_flag(dr.JitFlag.KernelHistory, False)
+            ms = sorted(((h.get("execution_time", 0.0), h.get("size", 0), h.get("operation_count", 0))
+                         for h in hist), reverse=True)
+            top = ", ".join(f"{m:.0f} ms ({n} lanes, {o} ops)" for m, n, o in ms[:a.kernels])
+            print(f"      {k:6s}: {len(hist)} launches, kernels {sum(m for m, _, _ in ms):.0f} ms; "
+                  f"largest {top}")
 
 
 if __name__ == "__main__":
