@@ -410,9 +410,13 @@ class HashGrid:
 
         # ---------------------- Count per slot, exclusive prefix sum ----------------------
         # Slots recomputed from the sorted points: coherent atomics; integer sums are exact.
+        # ReduceMode.Local (a packet's equal slots summed, then one atomic each): Dr.Jit's
+        # default gives each thread its own copy of a table below some size, which put the
+        # table's size in the kernel as a literal (a new kernel per table size) and measured
+        # 2.2x slower at 2^19 slots (3.2 against 1.4 ms, 250 K sorted points; alike at 2^23).
         sorted_slot = self._hash(self._cell_of(self.points))
         counts = dr.zeros(mi.UInt32, T + 1)
-        dr.scatter_add(counts, mi.UInt32(1), sorted_slot)
+        dr.scatter_add(counts, mi.UInt32(1), sorted_slot, mode=dr.ReduceMode.Local)
         self.cell_offsets = dr.prefix_sum(counts)
         dr.eval(self.cell_offsets, self.origin, self._dims)
 
