@@ -668,9 +668,9 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
             return dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
         # Emitter sampling has the paths of the depth-1 photons already.
         keep = pm.depth > 1 if self.direct == "emitter" else None
-        # The table size is fixed by the first pass: Dr.Jit bakes it into the grid's counting
-        # kernel (a scatter-add), so a size that follows each pass's photon count would
-        # compile a new kernel whenever it crosses a power of two.
+        # The table size is fixed by the first pass. (Dr.Jit baked it into the grid's counting
+        # kernel until that scatter-add took ReduceMode.Local; a size that follows each pass's
+        # photon count still changes the build's radix passes at 2^12 and 2^24 slots.)
         if self._table_size.get(kind) is None:
             self._table_size[kind] = max(len(pm), 1024)
         # Cells of twice the mean radius: a query of a typical radius visits ~2x2x2 cells. The
