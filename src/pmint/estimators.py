@@ -379,21 +379,19 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int, limit
             # so neither bias remains.
             ok &= ~(skip_cache & _is_cache_point(j, stride))
             flux = dr.select(ok, pm_l.gather_flux(j, ok), 0.0)
-            if not limits:
-                return flux
-            depth = unpack_depth(nd)
+            depth = unpack_depth(nd) if limits else None
             return [flux] + [dr.select(depth <= m, flux, 0.0) for m in lim_op]
 
-        init = mi.Spectrum(0.0) if not limits else [mi.Spectrum(0.0) for _ in range(len(limits) + 1)]
-        acc, _ = grid_l.range_query(q, r, irradiance, init)
+        acc, _ = grid_l.range_query(q, r, irradiance,
+                                    [mi.Spectrum(0.0) for _ in range(len(limits) + 1)])
         norm = dr.opaque(mi.Float, scale) / (dr.pi * dr.square(dr.opaque(mi.Float, r)))
-        return mi.Spectrum(acc * norm) if not limits else [mi.Spectrum(a * norm) for a in acc]
+        return [mi.Spectrum(a * norm) for a in acc]
 
+    # E, then E_m per limit; unwrapped to E alone without limits.
     n, m = len(photons), dr.width(p)
-    if m == 0:
-        return dr.zeros(mi.Spectrum, 0) if not limits else \
-            [dr.zeros(mi.Spectrum, 0) for _ in range(len(limits) + 1)]
     E = [dr.zeros(mi.Spectrum, m) for _ in range(len(limits) + 1)]
+    if m == 0:
+        return E if limits else E[0]
     j_all = dr.arange(mi.UInt32, n)
     free = ~_is_cache_point(j_all, stride)
     # The photons read are scaled up by n over their count: the count the hash chose in this
@@ -423,7 +421,7 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int, limit
                 pm_l = pm_l.in_grid_order(grid_l)
         E_l = irradiance_at(dr.gather(mi.Point3f, p, sel), dr.gather(mi.Normal3f, n_o, sel),
                             grid_l, pm_l, n / max(n_read, 1), pm_l is photons)
-        for E_i, E_li in zip(E, E_l if limits else [E_l]):
+        for E_i, E_li in zip(E, E_l):
             dr.scatter(E_i, E_li, sel)
         dr.eval(E)
         del grid_l, pm_l
@@ -457,21 +455,20 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     r = min(r_max, density_radius(n, area, k, factor=1.0) or r_max)
     limits = tuple(sorted({int(x) for x in limits}))
     E = cache_irradiance(photons, grid, p, n_o, r, k, stride, limits)
-    E, E_lim = (E[0], E[1:]) if limits else (E, [])
-    dr.eval(p, n_o, E, E_lim)
+    # E, then E_m per limit (a code holds finite values only).
+    E = [dr.select(dr.isfinite(x), x, 0.0) for x in (E if limits else [E])]
+    dr.eval(E)
     radius = density_radius(m, area, points_per_lookup, factor=1.0) or r_max
     radius = min(radius, r_max)
     # The cache in grid order, its grid index-free: a lookup reads a cell's points, normals
     # and irradiance from neighbouring memory, and the grid keeps no order (4 B per point less).
     grid = HashGrid(p, radius, index=False)
-    E = dr.select(dr.isfinite(E), E, 0.0)   # (a code holds finite values only)
     # (E_m <= E channel by channel: E's scale holds them too.)
-    e_max = float(dr.max(dr.max(E, axis=0))[0]) if dr.size_v(mi.Spectrum) > 1 else 1.0
+    e_max = float(dr.max(dr.max(E[0], axis=0))[0]) if dr.size_v(mi.Spectrum) > 1 else 1.0
     # A literal scale would compile a lookup kernel per scale.
     scale = dr.opaque(mi.Float, flux_scale_for(e_max, headroom_bits=1))
     key = position_key(p)
-    codes = [encode_flux(x, scale, key)
-             for x in [E] + [dr.select(dr.isfinite(x), x, 0.0) for x in E_lim]]
+    codes = [encode_flux(x, scale, key) for x in E]
     code, *codes = grid.permute([oct_encode(n_o, CACHE_NORMAL_BITS)] + codes)
     dr.eval(code, codes)
     grid.release_order()
