@@ -358,9 +358,11 @@ def test_vertex_records_round_trip():
         slot = dr.arange(mi.UInt32, n) * 2 + 1          # every other record
         verts.records.store(rec, slot, True)
         verts.records.count = 2 * n
-        back = verts.load(tuple(rec), slot)
-        for k, v in rec.items():
-            assert np.array_equal(as_np(v), as_np(back[k])), k
+        kept = tuple(k for k in rec if k in verts.records.fields)
+        assert len(kept) == len(rec) - 1 and "n_s" not in kept      # the full frame instead
+        back = verts.load(kept, slot)
+        for k in kept:
+            assert np.array_equal(as_np(rec[k]), as_np(back[k])), k
         # as an interaction, the stored BSDF evaluates as the original's
         si_l, _ = verts.interaction(slot, valid)
         v = np.array(valid)
@@ -377,6 +379,91 @@ def test_vertex_records_round_trip():
         again = verts.select((n - 1) - i, names).load(names, (n - 1) - i)
         for k in names:
             assert np.array_equal(as_np(again[k]), as_np(rec[k])), k
+
+
+def _sphere_scene(bsdf, texture=False):
+    """A unit sphere with ``bsdf`` (and beside it, with ``texture``, a second one whose
+    diffuse reflectance is a checkerboard) under a point light."""
+    d = {"type": "scene", "s": {"type": "sphere", "bsdf": bsdf},
+         "l": {"type": "point", "position": [0, 0, 4]}}
+    if texture:
+        d["t"] = {"type": "sphere", "center": [3, 0, 0], "bsdf": {
+            "type": "diffuse", "reflectance": {"type": "checkerboard"}}}
+    return mi.load_dict(d)
+
+
+ANISO = {"type": "roughconductor", "distribution": "ggx", "alpha_u": 0.05, "alpha_v": 0.5}
+
+
+def test_vertex_layout_keeps_what_the_scene_s_bsdfs_read():
+    """A light vertex record keeps the shading frame's tangents only for anisotropic BSDFs,
+    uv / prim_index / shape only for textures that vary over the surface (the shape also
+    for merging through transmissive lobes), everything for bump maps and for BSDFs written
+    in Python: the Cornell box's record is 24 floats, not 32."""
+    from pmint.integrators.vcm import LightVertices, _vertex_geometry
+
+    class PyBSDF(mi.BSDF):
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            self.m_flags = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide
+            self.m_components = [self.m_flags]
+
+        def to_string(self):
+            return "PyBSDF"
+    mi.register_bsdf("pmint_test_py_bsdf", lambda props: PyBSDF(props))
+    iso = {"type": "roughconductor", "alpha": 0.2}
+    cases = [
+        (_sphere_scene(diffuse([0.5, 0.5, 0.5])), False, False, ("p", "n", "n_s", "wi")),
+        (_sphere_scene(iso), False, False, ("p", "n", "n_s", "wi")),
+        (_sphere_scene(iso), False, True, ("p", "n", "n_s", "wi", "shape")),
+        (_sphere_scene(ANISO), False, False, ("p", "n", "sh_frame", "wi")),
+        (_sphere_scene({"type": "twosided", "material": ANISO}), False, False,
+         ("p", "n", "sh_frame", "wi")),
+        (_sphere_scene(iso, texture=True), False, False,
+         ("p", "n", "n_s", "wi", "shape", "uv", "prim_index")),
+        (_sphere_scene({"type": "twosided", "material": {"type": "pmint_test_py_bsdf"}}),
+         False, False, ("p", "n", "sh_frame", "wi", "shape", "uv", "prim_index")),
+        (_sphere_scene(diffuse([0.5, 0.5, 0.5])), True, False,
+         ("p", "n", "sh_frame", "wi", "shape", "uv", "prim_index")),
+    ]
+    for scene, partials, trans, want in cases:
+        assert _vertex_geometry(scene, partials, trans) == want
+    box = load_scene("cornell-box", res=8)
+    geometry = _vertex_geometry(box, False, False)
+    assert LightVertices(geometry=geometry).records.stride == 24
+    assert LightVertices().records.stride == 32
+    assert set(LightVertices().geometry) == set(LightVertices.GEOMETRY)
+
+
+@pytest.mark.parametrize("aniso", [False, True])
+def test_compact_vertex_frame_evaluates_isotropic_bsdfs_as_the_full_one(aniso):
+    """Without tangents a stored vertex's frame is rebuilt around its shading normal: an
+    isotropic BSDF evaluates there as at the original interaction (a rotation about n), an
+    anisotropic one does not, which is why its scenes keep the frame."""
+    import drjit as dr
+    from pmint.integrators.vcm import LightVertices
+    bsdf = ANISO if aniso else {"type": "roughconductor", "distribution": "ggx", "alpha": 0.2}
+    scene = _sphere_scene(bsdf)
+    n = 256
+    rng = np.random.default_rng(5)
+    o = mi.Point3f(*[mi.Float(v) for v in rng.normal(size=(3, n)) * 3.0])
+    si = scene.ray_intersect(mi.Ray3f(o, dr.normalize(-o)))
+    valid = si.is_valid()
+    assert dr.all(valid)
+    verts = LightVertices(geometry=("p", "n", "n_s", "wi"))
+    verts.records.allocate(n)
+    rec = {k: dr.zeros(tp, n) for k, tp in verts.records.fields.items()}
+    rec.update(LightVertices.record(si, si.bsdf(), False))
+    verts.records.store(rec, dr.arange(mi.UInt32, n), True)
+    verts.records.count = n
+    si_l, back = verts.interaction(dr.arange(mi.UInt32, n), valid, ("bsdf",))
+    wo_world = dr.normalize(si.n + mi.Vector3f(*[mi.Float(v) for v in rng.normal(size=(3, n)) * 0.5]))
+    ctx = mi.BSDFContext()
+    f0 = np.array(si.bsdf().eval(ctx, si, si.to_local(wo_world), valid))
+    f1 = np.array(back["bsdf"].eval(ctx, si_l, si_l.to_local(wo_world), valid))
+    assert (f0 > 0).mean() > 0.5
+    close = np.allclose(f1, f0, rtol=1e-4, atol=1e-6)
+    assert close != aniso
 
 
 @pytest.mark.parametrize("subset", [False, True])

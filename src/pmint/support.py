@@ -597,6 +597,8 @@ def _build_table() -> list:
         Entry("bsdf", "roughplastic", cell=_sphere_on({"type": "roughplastic", "alpha": 0.2})),
         Entry("bsdf", "conductor", cell=_sphere_on({"type": "conductor", "material": "Au"})),
         Entry("bsdf", "roughconductor", cell=_sphere_on({"type": "roughconductor", "alpha": 0.2})),
+        Entry("bsdf", "roughconductor", "anisotropic", cell=_sphere_on({
+            "type": "roughconductor", "distribution": "ggx", "alpha_u": 0.05, "alpha_v": 0.4})),
         Entry("bsdf", "dielectric", cell=_sphere_on({"type": "dielectric"})),
         Entry("bsdf", "roughdielectric", cell=_sphere_on({"type": "roughdielectric", "alpha": 0.2})),
         Entry("bsdf", "thindielectric", cell=_pane_over({"type": "thindielectric"}),
@@ -777,9 +779,9 @@ def markdown() -> str:
         "**yes**: supported and tested. **limited**: supported with the stated limit. "
         "**refused**: the integrator raises an error with the reason. **n/a**: Mitsuba itself "
         "cannot render it in rgb/mono variants (loading or rendering fails, with `path` too). "
-        "**untested**: no test scene yet (why). Media are rendered by sppm and ppm (issue 13); "
-        "photonmapper, vcm and bdpt refuse them until issues 13 and 14 add them there. The "
-        "other refusals are defects the matrix found, refused until fixed.",
+        "**untested**: no test scene yet (why). Every integrator renders media (issues 13 and "
+        "14); the remaining refusals are what an integrator cannot estimate (each names its "
+        "reason in the notes).",
         "",
         *head, *rows, "", "Notes:", "", *notes, ""])
 

@@ -332,17 +332,27 @@ class LightVertices:
     record (:class:`Records`) of what a connection's BSDF evaluation and the MIS weights
     read, not a whole SurfaceInteraction3f (storing one, 44 words with its derivatives,
     took a third of the light pass). ``wi`` is in world space (merging reads it so;
-    connections take it to the shading frame). ``dp_du``, ``dp_dv`` are kept only for
-    scenes whose BSDFs read them (bump and normal maps)."""
+    connections take it to the shading frame). ``geometry`` names the fields of the
+    interaction kept (:func:`_vertex_geometry`: the scene's BSDFs decide; default all of
+    :attr:`GEOMETRY`); ``dp_du``, ``dp_dv`` are kept only for scenes whose BSDFs read them
+    (bump and normal maps)."""
+    #: Every geometry field; ``n_s`` (the shading normal alone, the frame rebuilt around it)
+    #: stands in for ``sh_frame`` where no BSDF reads the tangents.
     GEOMETRY = ("p", "n", "sh_frame", "uv", "wi", "shape", "prim_index")
     PARTIALS = ("dp_du", "dp_dv")
+    _TYPES = {"shape": mi.ShapePtr, "sh_frame": mi.Frame3f, "n_s": mi.Normal3f,
+              "uv": mi.Point2f, "prim_index": mi.UInt32}
 
-    def __init__(self, partials: bool = False, media: bool = False):
-        # What merging reads first (the first four packets, in RGB and mono), then the rest.
+    def __init__(self, partials: bool = False, media: bool = False, geometry=None):
+        self.geometry = self.GEOMETRY if geometry is None else tuple(geometry)
+        # What merging reads first (the first four packets, in RGB and mono; with
+        # transmissive lobes the shape as well, next), then the rest.
         t = {"wi": mi.Vector3f, "n": mi.Normal3f, "p": mi.Point3f, "beta": mi.Spectrum,
-             "dvcm": mi.Float, "dvm": mi.Float, "depth": mi.UInt32, "dvc": mi.Float,
-             "sh_frame": mi.Frame3f, "uv": mi.Point2f, "shape": mi.ShapePtr,
-             "prim_index": mi.UInt32, "bsdf": mi.BSDFPtr}
+             "dvcm": mi.Float, "dvm": mi.Float, "depth": mi.UInt32, "dvc": mi.Float}
+        for name in ("shape", "sh_frame", "n_s", "uv", "prim_index"):
+            if name in self.geometry:
+                t[name] = self._TYPES[name]
+        t["bsdf"] = mi.BSDFPtr
         if partials:
             t["dp_du"] = t["dp_dv"] = mi.Vector3f
         if media:
@@ -370,9 +380,11 @@ class LightVertices:
     @staticmethod
     def record(si: mi.SurfaceInteraction3f, bsdf: mi.BSDFPtr, partials: bool) -> dict:
         """The geometric part of a vertex's record, from its interaction (and its BSDF:
-        stored, not looked up again through the shape by every connection)."""
-        rec = {"p": si.p, "n": si.n, "sh_frame": si.sh_frame, "uv": si.uv, "bsdf": bsdf,
-               "wi": si.to_world(si.wi), "shape": si.shape, "prim_index": si.prim_index}
+        stored, not looked up again through the shape by every connection); the store
+        keeps the fields of its layout."""
+        rec = {"p": si.p, "n": si.n, "sh_frame": si.sh_frame, "n_s": si.sh_frame.n, "uv": si.uv,
+               "bsdf": bsdf, "wi": si.to_world(si.wi), "shape": si.shape,
+               "prim_index": si.prim_index}
         if partials:
             rec["dp_du"], rec["dp_dv"] = si.dp_du, si.dp_dv
         return rec
@@ -399,14 +411,48 @@ class LightVertices:
 
     def interaction(self, idx, active=True, extra=()):
         """Vertices ``idx`` as surface interactions (what their BSDFs read), and the fields
-        ``extra`` of their records."""
-        names = self.GEOMETRY + (self.PARTIALS if self.partials else ())
+        ``extra`` of their records. Fields the layout leaves out stay zero; with ``n_s``
+        the shading frame is Frame3f(n_s), the tangents of which only anisotropic BSDFs
+        (which keep the stored frame) would notice."""
+        names = self.geometry + (self.PARTIALS if self.partials else ())
         rec = self.load(names + tuple(extra), idx, active)
         si = dr.zeros(mi.SurfaceInteraction3f)
         for name in names:
-            setattr(si, name, rec[name])
+            if name == "n_s":
+                si.sh_frame = mi.Frame3f(rec[name])
+            else:
+                setattr(si, name, rec[name])
         si.wi = si.to_local(si.wi)
         return si, rec
+
+
+def _vertex_geometry(scene, partials: bool, transmission: bool) -> tuple:
+    """The geometry fields (:class:`LightVertices`) a light vertex's record needs in
+    ``scene``: the shading frame's tangents only where a BSDF is anisotropic (else the
+    shading normal, 3 floats instead of 9), uv and prim_index (and the shape) only where a
+    BSDF's texture varies over the surface (mesh attributes read shape and prim_index);
+    the shape also where merging meets transmissive lobes (it compares shapes). Bump and
+    normal maps (``partials``), and BSDFs or textures written in Python, which may read
+    any field, keep them all. Without tangents and uv a Cornell-box record is 24 floats
+    instead of 32 (six packets to write and to gather instead of eight: 2-6 % off a vcm or
+    bdpt iteration at 256², kernel-history A/B in one process)."""
+    tangents = varying = bool(partials)
+    for shape, _, _ in scene_shapes(scene):
+        bsdf = shape.bsdf()
+        if bsdf is None:
+            continue
+        tangents |= mi.has_flag(bsdf.flags(), mi.BSDFFlags.Anisotropic)
+        for obj in mi.traverse(bsdf).hierarchy:
+            if isinstance(obj, mi.Texture):
+                varying |= type(obj) is not mi.Texture or obj.is_spatially_varying()
+            elif isinstance(obj, mi.BSDF) and type(obj) is not mi.BSDF:
+                tangents = varying = True          # a BSDF written in Python
+    out = ("p", "n", "sh_frame" if tangents else "n_s", "wi")
+    if varying or transmission:
+        out += ("shape",)
+    if varying:
+        out += ("uv", "prim_index")
+    return out
 
 
 # ---------------------------------------------------------------------- the integrator
@@ -623,6 +669,7 @@ class VCM(mi.SamplingIntegrator):
             self._buffer_for = n_light
         self._partials = _reads_uv_partials(scene)
         self._transmission = _has_smooth_transmission(scene)
+        self._geometry = _vertex_geometry(scene, self._partials, self._transmission)
         self._media = scene_media(scene)
         self._center = mi.ScalarPoint3f(feat.center)
         rv1 = None
@@ -921,7 +968,7 @@ class VCM(mi.SamplingIntegrator):
         counter = dr.zeros(mi.UInt32, 1)
         dr.make_opaque(counter)
         if store:
-            buf = LightVertices(self._partials, bool(media))
+            buf = LightVertices(self._partials, bool(media), self._geometry)
             buf.records.allocate(cap)
             splats = dr.empty(mi.Float, 4 * cap)    # light tracing: value, pixel
         cap_op = dr.opaque(mi.UInt32, cap)
@@ -972,6 +1019,7 @@ class VCM(mi.SamplingIntegrator):
                         "n": dr.select(vol, mi.Normal3f(0.0), si.n),
                         "sh_frame": mi.Frame3f(dr.select(vol, fr.s, sh.s), dr.select(vol, fr.t, sh.t),
                                                dr.select(vol, fr.n, sh.n)),
+                        "n_s": dr.select(vol, fr.n, sh.n),
                         "depth": dr.select(vol, depth_rec | VM.VOL_BIT, depth_rec),
                         "medium": medium, "sig": v.sig})
                 buf.records.store(rec, slot, ok)
