@@ -690,7 +690,7 @@ def test_knn_every_list_length_matches_brute_force():
 def test_knn_one_lane_needing_a_count_pass_runs_two():
     """A k-NN lane whose list is full of ties at r_k gets its count from a count pass; when
     it is the only one (a query at the centre of six points at distance 1, k = 3, beside a
-    query without ties), its lane goes in twice (grid._no_single_lane), so no kernel runs
+    query without ties), its lane goes in twice (util.no_single_lane), so no kernel runs
     at width 1 (a broadcast variant, compiled the first time a seed leaves one such lane),
     and the counts are still the brute force's."""
     rng = np.random.default_rng(5)

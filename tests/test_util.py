@@ -4,7 +4,7 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from pmint.util import arange, uint32_from_numpy
+from pmint.util import arange, no_single_lane, uint32_from_numpy
 
 
 def _kernels(fn):
@@ -47,3 +47,26 @@ def test_arange_of_any_start_and_step_runs_one_kernel():
         np.testing.assert_array_equal(arange(a, b, s).numpy(), np.arange(a, b, s))
     with pytest.raises(ValueError, match="step"):
         arange(0, 10, 0)
+
+
+def test_a_lone_lane_goes_in_twice_and_runs_the_kernels_of_two():
+    """no_single_lane: a width-1 index array feeds kernels a broadcast scalar (other IR than
+    the same kernel over two or more lanes); given twice, the lane runs the kernel of any
+    width >= 2. Wider (and empty) arrays come back as they are."""
+    data = dr.arange(mi.Float, 100) * 0.5
+    dr.eval(data)
+
+    def kernel(idx):
+        out = dr.gather(mi.Float, data, idx) * 3.0 + 1.0
+        return _kernels(lambda: dr.eval(out))
+
+    lone = dr.compress(dr.arange(mi.UInt32, 100) == 37)
+    assert dr.width(lone) == 1
+    assert kernel(lone) != kernel(mi.UInt32([5, 9, 11]))                  # why it exists
+    twice = no_single_lane(lone)
+    np.testing.assert_array_equal(twice.numpy(), [37, 37])
+    assert kernel(twice) == kernel(mi.UInt32([5, 9, 11]))
+    three = mi.UInt32([1, 2, 3])
+    assert no_single_lane(three) is three
+    empty = dr.zeros(mi.UInt32, 0)
+    assert dr.width(no_single_lane(empty)) == 0

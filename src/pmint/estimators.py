@@ -24,7 +24,7 @@ import numpy as np
 from .tracing.records import (decode_flux, encode_flux, flux_scale_for, oct_decode, oct_encode,
                               position_key, unpack_depth, unpack_normal)
 from .tracing.transport import diffuse_only, has_smooth_transmission
-from .util import uint32_from_numpy
+from .util import no_single_lane, uint32_from_numpy
 
 KERNELS = ("box", "cone", "epanechnikov")
 _KERNEL_AREA = {"box": 1.0, "cone": 1.0 / 3.0, "epanechnikov": 0.5}
@@ -403,9 +403,7 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int, limit
         at = np.flatnonzero(level == lv)
         if len(at) == 0:
             continue
-        if len(at) == 1:
-            at = np.repeat(at, 2)   # no width-1 (broadcast) kernel variants
-        sel = uint32_from_numpy(at)
+        sel = no_single_lane(uint32_from_numpy(at))   # (scattered twice, the same value)
         grid_l, pm_l, n_read = grid, photons, n_free
         if lv > 0:
             # One photon in 4^lv that is not a cache point, in a grid of cells r (a query's

@@ -41,6 +41,18 @@ def channel_mean(s) -> mi.Float:
     return out / c
 
 
+def no_single_lane(idx: mi.UInt32) -> mi.UInt32:
+    """Lane indices ``idx`` with a lone lane given twice: Dr.Jit compiles a width-1 input as
+    a broadcast scalar, a second variant of every kernel it feeds, met by chance where one
+    lane is left (one photon alive, one k-NN query still open). The copy is built on the
+    host (no kernel of its own); what it may do is the caller's to say: be weighted 0, be
+    masked off, or write the same value twice."""
+    if dr.width(idx) == 1:
+        i = int(idx[0])
+        return mi.UInt32([i, i])
+    return idx
+
+
 def uint32_from_numpy(a) -> mi.UInt32:
     """A numpy integer array as ``mi.UInt32`` in 64-byte aligned memory. Dr.Jit maps numpy's
     memory without a copy and compiles a kernel's loads with the alignment it finds there

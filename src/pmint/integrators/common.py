@@ -5,6 +5,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from ..util import no_single_lane
 from ..variants import require_supported
 
 
@@ -178,8 +179,7 @@ def compact(mask):
     idx = dr.compress(mask)
     n = dr.width(idx)
     if n == 1:
-        i = int(idx[0])
-        return mi.UInt32([i, i]), mi.Float([1.0, 0.0])   # host arrays: no kernel of their own
+        return no_single_lane(idx), mi.Float([1.0, 0.0])   # host arrays: no kernel of their own
     w = dr.full(mi.Float, 1.0, n)
     dr.make_opaque(w)   # a stored array either way, so both cases run the same kernels
     return idx, w

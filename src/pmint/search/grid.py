@@ -71,6 +71,8 @@ from typing import Callable
 import drjit as dr
 import mitsuba as mi
 
+from ..util import no_single_lane
+
 __all__ = ["HashGrid", "KNN_BINS", "KNN_LIST", "KNN_MAX_PASSES", "PACKET_POINTS", "SCAN_HEAVY",
            "gather_interleaved", "interleave"]
 
@@ -198,13 +200,6 @@ def gather_interleaved(flat: mi.Float, perm: mi.UInt32, types) -> list:
            for i, tp in enumerate(types)]
     dr.eval(*out)
     return out
-
-
-def _no_single_lane(lanes: mi.UInt32) -> mi.UInt32:
-    """Lane indices, one lane given twice: a one-lane input compiles broadcast variants of
-    the kernels it feeds (a k-NN pass, the count pass after it); the duplicate's scatters
-    write the same values."""
-    return mi.UInt32([lanes[0], lanes[0]]) if dr.width(lanes) == 1 else lanes
 
 
 def _tree_map(f, tree):
@@ -772,7 +767,7 @@ class HashGrid:
                 lanes = dr.compress(sel)
                 if dr.width(lanes) == 0:
                     continue
-                lanes = _no_single_lane(lanes)
+                lanes = no_single_lane(lanes)   # (its scatters write the same values twice)
                 g = lambda tp, v: dr.gather(tp, v, lanes)  # noqa: E731
                 args = (g(mi.Point3f, p), g(mi.Float, lo), g(mi.Float, hi), g(mi.UInt32, kk),
                         k_op)
@@ -796,7 +791,7 @@ class HashGrid:
                 dr.scatter(done, mi.Bool(True), lanes, found)
             dr.eval(r_k, cnt, need_count, done, lo, hi, kk)
 
-        lanes = _no_single_lane(dr.compress(need_count))
+        lanes = no_single_lane(dr.compress(need_count))
         if dr.width(lanes) > 0:
             c = self.count(dr.gather(mi.Point3f, p, lanes), dr.gather(mi.Float, r_k, lanes))
             dr.scatter(cnt, c, lanes)

@@ -34,7 +34,7 @@ import mitsuba as mi
 
 from ..integrators.common import while_active
 from ..search.grid import PACKET_POINTS, gather_interleaved, interleave
-from ..util import concat
+from ..util import concat, no_single_lane
 from .emission import EmitterPowers, emitter_powers, sample_emission
 from .rays import spawn_ray
 from .media import (SceneMedia, after_surface, emitter_media, free_flight, medium_table,
@@ -483,11 +483,8 @@ def _trace_chunk(scene, powers, n_total, offset, n, seed, cap, rr_depth, caustic
         live = dr.width(idx)
         if live == 0:
             break
-        if live == 1:
-            # A width-1 wavefront would compile a broadcast variant of every kernel: pad it
-            # with a dead copy of the lane (masked out of storing and scattering below).
-            i = int(idx[0])
-            idx = mi.UInt32([i, i])   # built on the host: no kernel of its own
+        # A lone lane goes in twice, the copy masked out of storing and scattering below.
+        idx = no_single_lane(idx)
         pad = dr.arange(mi.UInt32, dr.width(idx)) >= dr.opaque(mi.UInt32, live)
         g = lambda x: dr.gather(type(x), x, idx)
         state = [g(x) for x in state]
