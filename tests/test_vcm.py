@@ -400,6 +400,7 @@ def test_vertex_layout_keeps_what_the_scene_s_bsdfs_read():
     uv / prim_index / shape only for textures that vary over the surface (the shape also
     for merging through transmissive lobes), everything for bump maps and for BSDFs written
     in Python: the Cornell box's record is 24 floats, not 32."""
+    import drjit as dr
     from pmint.integrators.vcm import LightVertices, _vertex_geometry
 
     class PyBSDF(mi.BSDF):
@@ -410,6 +411,19 @@ def test_vertex_layout_keeps_what_the_scene_s_bsdfs_read():
 
         def to_string(self):
             return "PyBSDF"
+        # (never rendered; harmless should a render trace it while the scene is alive)
+
+        def eval(self, ctx, si, wo, active=True):
+            return mi.Spectrum(0.0)
+
+        def pdf(self, ctx, si, wo, active=True):
+            return mi.Float(0.0)
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            return mi.Spectrum(0.0), mi.Float(0.0)
+
+        def sample(self, ctx, si, s1, s2, active=True):
+            return dr.zeros(mi.BSDFSample3f), mi.Spectrum(0.0)
     mi.register_bsdf("pmint_test_py_bsdf", lambda props: PyBSDF(props))
     iso = {"type": "roughconductor", "alpha": 0.2}
     cases = [
@@ -428,11 +442,22 @@ def test_vertex_layout_keeps_what_the_scene_s_bsdfs_read():
     ]
     for scene, partials, trans, want in cases:
         assert _vertex_geometry(scene, partials, trans) == want
+    del cases, scene     # (Dr.Jit traces the BSDFs alive in the process into later renders)
     box = load_scene("cornell-box", res=8)
     geometry = _vertex_geometry(box, False, False)
     assert LightVertices(geometry=geometry).records.stride == 24
     assert LightVertices().records.stride == 32
     assert set(LightVertices().geometry) == set(LightVertices.GEOMETRY)
+
+
+def test_stats_report_the_bytes_of_a_light_vertex():
+    """96 B of record and 16 B of camera splat per stored vertex on the Cornell box; none
+    where no vertex is stored (mode pt)."""
+    box = load_scene("cornell-box", res=8)
+    for mode, want in (("bpt", 112), ("vcm", 112), ("pt", 0)):
+        integ = mi.load_dict({"type": "vcm", "mode": mode, "max_depth": 4})
+        mi.render(box, integrator=integ, spp=1)
+        assert integ.stats["light_vertex_bytes"] == want, mode
 
 
 @pytest.mark.parametrize("aniso", [False, True])

@@ -541,7 +541,8 @@ class VCM(mi.SamplingIntegrator):
     every connection, merging at medium vertices in a ball of radius ``volume_radius``
     (integrators/vcm_media.py). The image is developed per pixel with a box
     filter (light tracing splats into the pixel its ray hits), whatever the film's filter.
-    :attr:`stats` says what the last render did; :attr:`partial` holds its mergeable result
+    :attr:`stats` says what the last render did (``light_vertex_bytes``: the memory of one
+    stored light vertex, its record and its camera splat); :attr:`partial` holds its mergeable result
     (:meth:`render_partial` renders a range of global iterations).
 
     .. tabs::
@@ -691,6 +692,10 @@ class VCM(mi.SamplingIntegrator):
         times, done, stopped_by = [], 0, "iterations"
         counts = {"light_vertices": 0, "paths_capped": 0, "nonfinite_dropped": 0,
                   "passes_retraced": 0}
+        # Bytes a stored light vertex takes: its record and its camera splat (4 floats).
+        vertex_bytes = 4 * (LightVertices(self._partials, bool(self._media),
+                                          self._geometry).records.stride + 4) \
+            if self.c_vc or self.c_vm else 0
         while n_max is None or done < n_max:
             t_it = time.perf_counter()
             it = first + done
@@ -717,7 +722,8 @@ class VCM(mi.SamplingIntegrator):
             times.append(now - t_it)
             self.stats = {"integrator": self.NAME, "mode": self.mode, "iterations": done,
                           "first_iteration": first, "seed": seed, "light_paths": n_light,
-                          "radius": r, "initial_radius": r1, **counts, "time_s": now - t0,
+                          "radius": r, "initial_radius": r1, **counts,
+                          "light_vertex_bytes": vertex_bytes, "time_s": now - t0,
                           **({"volume_radius": rv, "initial_volume_radius": rv1}
                              if rv1 is not None and self.c_vm else {}),
                           "iteration_times_s": times, "stopped_by": stopped_by}
