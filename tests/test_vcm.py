@@ -460,6 +460,62 @@ def test_stats_report_the_bytes_of_a_light_vertex():
         assert integ.stats["light_vertex_bytes"] == want, mode
 
 
+def _layout_cases():
+    from pmint import support
+    return [pytest.param(e.key, id=e.key) for e in support.table()
+            if e.category in ("bsdf", "texture", "spectrum") and e.cell is not None
+            and e.status("vcm")[0] == support.SUPPORTED]
+
+
+@pytest.mark.parametrize("key", _layout_cases())
+def test_light_vertex_layout_evaluates_every_bsdf_as_its_interaction(key):
+    """For every BSDF, texture and spectrum line of the support matrix that vcm renders: the
+    light vertex record the scene's layout keeps (_vertex_geometry) rebuilds an interaction
+    at which the vertex's BSDF evaluates (f and pdf, Importance mode, as a connection asks)
+    as at the original hit, within float rounding. (A mesh_attribute texture, which says it
+    does not vary over the surface, lost its uv and primitive here: 2 % off.)"""
+    import drjit as dr
+    from pmint import support
+    from pmint.integrators.vcm import (LightVertices, _has_smooth_transmission,
+                                       _reads_uv_partials, _vertex_geometry)
+    d, _ = support.cell_stage([support.find(key).cell])
+    scene = mi.load_dict(d)
+    partials = _reads_uv_partials(scene)
+    geometry = _vertex_geometry(scene, partials, _has_smooth_transmission(scene))
+    bb = scene.bbox()
+    n = 4096
+    rng = np.random.default_rng(11)
+    u = rng.random((2, n))
+    o = mi.Point3f(mi.Float(bb.min.x + u[0] * (bb.max.x - bb.min.x)),
+                   mi.Float(bb.min.y + u[1] * (bb.max.y - bb.min.y)), mi.Float(bb.max.z + 1.0))
+    d = dr.normalize(mi.Vector3f(*[mi.Float(v) for v in rng.normal(scale=0.2, size=(2, n))],
+                                 mi.Float(-1.0)))
+    si = scene.ray_intersect(mi.Ray3f(o, d))
+    bsdf = si.bsdf()
+    valid = si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+    assert dr.count(valid)[0] > n // 8
+    verts = LightVertices(partials, geometry=geometry)
+    verts.records.allocate(n)
+    rec = {k: dr.zeros(tp, n) for k, tp in verts.records.fields.items()}
+    rec.update(LightVertices.record(si, bsdf, partials))
+    idx = dr.arange(mi.UInt32, n)
+    verts.records.store(rec, idx, True)
+    verts.records.count = n
+    si_l, back = verts.interaction(idx, valid, ("bsdf",))
+    wo = dr.normalize(mi.Vector3f(*[mi.Float(v) for v in rng.normal(size=(3, n))]))
+    ctx = mi.BSDFContext(mi.TransportMode.Importance)
+    f0, p0 = bsdf.eval_pdf(ctx, si, si.to_local(wo), valid)
+    f1, p1 = back["bsdf"].eval_pdf(ctx, si_l, si_l.to_local(wo), valid)
+    v = np.array(valid)
+    f0, f1 = np.array(f0)[:, v], np.array(f1)[:, v]
+    p0, p1 = np.array(p0)[v], np.array(p1)[v]
+    assert (f0 > 0).any()
+    scale = max(float(np.abs(f0).max()), 1e-6)
+    assert np.abs(f1 - f0).max() <= 1e-4 * scale, \
+        f"{key} ({geometry}): f differs by {np.abs(f1 - f0).max():.3g} of {scale:.3g}"
+    assert np.allclose(p1, p0, rtol=1e-3, atol=1e-5 * max(float(p0.max()), 1e-6)), key
+
+
 @pytest.mark.parametrize("aniso", [False, True])
 def test_compact_vertex_frame_evaluates_isotropic_bsdfs_as_the_full_one(aniso):
     """Without tangents a stored vertex's frame is rebuilt around its shading normal: an

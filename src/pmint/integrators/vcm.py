@@ -426,14 +426,21 @@ class LightVertices:
         return si, rec
 
 
+#: Mitsuba's textures that are one value (or spectrum) everywhere: a BSDF holding only these
+#: reads no uv, shape or primitive. Any other texture counts as varying, whatever its
+#: ``is_spatially_varying()`` says (``mesh_attribute`` says False, and reads all three).
+_CONSTANT_TEXTURES = ("UniformSpectrum", "SRGBReflectanceSpectrum", "RegularSpectrum",
+                      "IrregularSpectrum", "BlackBodySpectrum", "D65Spectrum")
+
+
 def _vertex_geometry(scene, partials: bool, transmission: bool) -> tuple:
     """The geometry fields (:class:`LightVertices`) a light vertex's record needs in
     ``scene``: the shading frame's tangents only where a BSDF is anisotropic (else the
     shading normal, 3 floats instead of 9), uv and prim_index (and the shape) only where a
-    BSDF's texture varies over the surface (mesh attributes read shape and prim_index);
-    the shape also where merging meets transmissive lobes (it compares shapes). Bump and
-    normal maps (``partials``), and BSDFs or textures written in Python, which may read
-    any field, keep them all. Without tangents and uv a Cornell-box record is 24 floats
+    BSDF has a texture other than a constant one (:data:`_CONSTANT_TEXTURES`; mesh
+    attributes read shape and prim_index); the shape also where merging meets transmissive
+    lobes (it compares shapes). Bump and normal maps (``partials``), and BSDFs or textures
+    written in Python, which may read any field, keep them all. Without tangents and uv a Cornell-box record is 24 floats
     instead of 32 (six packets to write and to gather instead of eight: 2-6 % off a vcm or
     bdpt iteration at 256², kernel-history A/B in one process)."""
     tangents = varying = bool(partials)
@@ -444,7 +451,8 @@ def _vertex_geometry(scene, partials: bool, transmission: bool) -> tuple:
         tangents |= mi.has_flag(bsdf.flags(), mi.BSDFFlags.Anisotropic)
         for obj in mi.traverse(bsdf).hierarchy:
             if isinstance(obj, mi.Texture):
-                varying |= type(obj) is not mi.Texture or obj.is_spatially_varying()
+                varying |= type(obj) is not mi.Texture or obj.is_spatially_varying() or \
+                    obj.class_name() not in _CONSTANT_TEXTURES
             elif isinstance(obj, mi.BSDF) and type(obj) is not mi.BSDF:
                 tangents = varying = True          # a BSDF written in Python
     out = ("p", "n", "sh_frame" if tangents else "n_s", "wi")
