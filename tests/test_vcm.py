@@ -402,6 +402,7 @@ def test_vertex_layout_keeps_what_the_scene_s_bsdfs_read():
     in Python: the Cornell box's record is 24 floats, not 32."""
     import drjit as dr
     from pmint.integrators.vcm import LightVertices, _vertex_geometry
+    from pmint.support import bitmap_texture
 
     class PyBSDF(mi.BSDF):
         def __init__(self, props):
@@ -439,6 +440,10 @@ def test_vertex_layout_keeps_what_the_scene_s_bsdfs_read():
          False, False, ("p", "n", "sh_frame", "wi", "shape", "uv", "prim_index")),
         (_sphere_scene(diffuse([0.5, 0.5, 0.5])), True, False,
          ("p", "n", "sh_frame", "wi", "shape", "uv", "prim_index")),
+        # a bump map that the caller's partials test missed: its frame is perturbed
+        (_sphere_scene({"type": "twosided", "material": {
+            "type": "bumpmap", "arbitrary": bitmap_texture("bump"), "bsdf": diffuse([0.5] * 3)}}),
+         False, False, ("p", "n", "sh_frame", "wi", "shape", "uv", "prim_index")),
     ]
     for scene, partials, trans, want in cases:
         assert _vertex_geometry(scene, partials, trans) == want

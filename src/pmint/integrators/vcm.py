@@ -439,10 +439,12 @@ def _vertex_geometry(scene, partials: bool, transmission: bool) -> tuple:
     shading normal, 3 floats instead of 9), uv and prim_index (and the shape) only where a
     BSDF has a texture other than a constant one (:data:`_CONSTANT_TEXTURES`; mesh
     attributes read shape and prim_index); the shape also where merging meets transmissive
-    lobes (it compares shapes). Bump and normal maps (``partials``), and BSDFs or textures
-    written in Python, which may read any field, keep them all. Without tangents and uv a Cornell-box record is 24 floats
-    instead of 32 (six packets to write and to gather instead of eight: 2-6 % off a vcm or
-    bdpt iteration at 256², kernel-history A/B in one process)."""
+    lobes (it compares shapes). Bump and normal maps (``partials``, or met anywhere in a
+    BSDF's hierarchy), and BSDFs or textures written in Python, which may read any field,
+    keep them all. Without tangents and uv a Cornell-box record is 24 floats instead of 32
+    (six packets to write and to gather instead of eight: 2-6 % off a vcm or bdpt iteration
+    at 256², kernel-history A/B in one process; test_vcm.py checks every BSDF, texture and
+    spectrum line of the support matrix)."""
     tangents = varying = bool(partials)
     for shape, _, _ in scene_shapes(scene):
         bsdf = shape.bsdf()
@@ -453,8 +455,9 @@ def _vertex_geometry(scene, partials: bool, transmission: bool) -> tuple:
             if isinstance(obj, mi.Texture):
                 varying |= type(obj) is not mi.Texture or obj.is_spatially_varying() or \
                     obj.class_name() not in _CONSTANT_TEXTURES
-            elif isinstance(obj, mi.BSDF) and type(obj) is not mi.BSDF:
-                tangents = varying = True          # a BSDF written in Python
+            elif isinstance(obj, mi.BSDF) and (type(obj) is not mi.BSDF or
+                                               obj.class_name() in ("BumpMap", "NormalMap")):
+                tangents = varying = True          # written in Python, or a perturbed frame
     out = ("p", "n", "sh_frame" if tangents else "n_s", "wi")
     if varying or transmission:
         out += ("shape",)
@@ -550,8 +553,8 @@ class VCM(mi.SamplingIntegrator):
     (integrators/vcm_media.py). The image is developed per pixel with a box
     filter (light tracing splats into the pixel its ray hits), whatever the film's filter.
     :attr:`stats` says what the last render did (``light_vertex_bytes``: the memory of one
-    stored light vertex, its record and its camera splat); :attr:`partial` holds its mergeable result
-    (:meth:`render_partial` renders a range of global iterations).
+    stored light vertex, its record and its camera splat); :attr:`partial` holds its
+    mergeable result (:meth:`render_partial` renders a range of global iterations).
 
     .. tabs::
 
