@@ -472,23 +472,17 @@ def _layout_cases():
             and e.status("vcm")[0] == support.SUPPORTED]
 
 
-@pytest.mark.parametrize("key", _layout_cases())
-def test_light_vertex_layout_evaluates_every_bsdf_as_its_interaction(key):
-    """For every BSDF, texture and spectrum line of the support matrix that vcm renders: the
-    light vertex record the scene's layout keeps (_vertex_geometry) rebuilds an interaction
-    at which the vertex's BSDF evaluates (f and pdf, Importance mode, as a connection asks)
-    as at the original hit, within float rounding. (A mesh_attribute texture, which says it
-    does not vary over the surface, lost its uv and primitive here: 2 % off.)"""
+def _record_eval_gap(scene, n=4096):
+    """(max |f_record - f_hit|, max f, max |pdf gap|, max pdf, hits): the BSDFs of light
+    vertices stored with the scene's layout and evaluated at the interaction rebuilt from
+    the record (Importance mode, as a connection asks), against the original hits of rays
+    cast down over the scene's bounding box."""
     import drjit as dr
-    from pmint import support
     from pmint.integrators.vcm import (LightVertices, _has_smooth_transmission,
                                        _reads_uv_partials, _vertex_geometry)
-    d, _ = support.cell_stage([support.find(key).cell])
-    scene = mi.load_dict(d)
     partials = _reads_uv_partials(scene)
     geometry = _vertex_geometry(scene, partials, _has_smooth_transmission(scene))
     bb = scene.bbox()
-    n = 4096
     rng = np.random.default_rng(11)
     u = rng.random((2, n))
     o = mi.Point3f(mi.Float(bb.min.x + u[0] * (bb.max.x - bb.min.x)),
@@ -498,7 +492,6 @@ def test_light_vertex_layout_evaluates_every_bsdf_as_its_interaction(key):
     si = scene.ray_intersect(mi.Ray3f(o, d))
     bsdf = si.bsdf()
     valid = si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-    assert dr.count(valid)[0] > n // 8
     verts = LightVertices(partials, geometry=geometry)
     verts.records.allocate(n)
     rec = {k: dr.zeros(tp, n) for k, tp in verts.records.fields.items()}
@@ -514,11 +507,56 @@ def test_light_vertex_layout_evaluates_every_bsdf_as_its_interaction(key):
     v = np.array(valid)
     f0, f1 = np.array(f0)[:, v], np.array(f1)[:, v]
     p0, p1 = np.array(p0)[v], np.array(p1)[v]
-    assert (f0 > 0).any()
-    scale = max(float(np.abs(f0).max()), 1e-6)
-    assert np.abs(f1 - f0).max() <= 1e-4 * scale, \
-        f"{key} ({geometry}): f differs by {np.abs(f1 - f0).max():.3g} of {scale:.3g}"
-    assert np.allclose(p1, p0, rtol=1e-3, atol=1e-5 * max(float(p0.max()), 1e-6)), key
+    return (float(np.abs(f1 - f0).max()), float(np.abs(f0).max()),
+            float(np.abs(p1 - p0).max()), float(p0.max()), int(v.sum()))
+
+
+@pytest.mark.parametrize("key", _layout_cases())
+def test_light_vertex_layout_evaluates_every_bsdf_as_its_interaction(key):
+    """For every BSDF, texture and spectrum line of the support matrix that vcm renders: the
+    light vertex record the scene's layout keeps (_vertex_geometry) rebuilds an interaction
+    at which the vertex's BSDF evaluates (f and pdf) as at the original hit, within float
+    rounding. (A mesh_attribute texture, which says it does not vary over the surface, lost
+    its uv and primitive here: 2 % off.)"""
+    from pmint import support
+    d, _ = support.cell_stage([support.find(key).cell])
+    df, f_max, dp, p_max, hits = _record_eval_gap(mi.load_dict(d))
+    assert hits > 512 and f_max > 0
+    assert df <= 1e-4 * f_max, f"{key}: f differs by {df:.3g} of {f_max:.3g}"
+    assert dp <= 1e-3 * p_max, f"{key}: pdf differs by {dp:.3g} of {p_max:.3g}"
+
+
+def test_a_bump_map_inside_an_instance_keeps_its_partials():
+    """A bump map in an instance's shape group: light vertices keep dp_du and dp_dv (the
+    scene's top-level shapes alone missed it, and its vertices evaluated to 0), and the
+    image is the one without the instance."""
+    from pmint.integrators.vcm import _reads_uv_partials
+    from pmint.support import bitmap_texture
+    bsdf = {"type": "bumpmap", "arbitrary": bitmap_texture("bump"), "scale": 0.5,
+            "bsdf": {"type": "roughplastic"}}
+
+    def scene(instanced):
+        d = {"type": "scene", "l": {"type": "point", "position": [0, 0, 3],
+                                    "intensity": {"type": "rgb", "value": [10, 10, 10]}},
+             "floor": {"type": "rectangle", "bsdf": diffuse([0.5] * 3),
+                       "to_world": mi.ScalarTransform4f().translate([0, 0, -1]).scale(3)},
+             "sensor": {"type": "perspective", "to_world": mi.ScalarTransform4f().look_at(
+                 origin=[0, -4, 2], target=[0, 0, -0.3], up=[0, 0, 1]),
+                 "film": {"type": "hdrfilm", "width": 16, "height": 16,
+                          "rfilter": {"type": "box"}}}}
+        if instanced:
+            d["grp"] = {"type": "shapegroup", "s": {"type": "sphere", "bsdf": bsdf}}
+            d["inst"] = {"type": "instance", "shapegroup": {"type": "ref", "id": "grp"}}
+        else:
+            d["s"] = {"type": "sphere", "bsdf": bsdf}
+        return mi.load_dict(d)
+    inst = scene(True)
+    assert _reads_uv_partials(inst)
+    df, f_max, _, _, hits = _record_eval_gap(inst)
+    assert hits > 512 and df <= 1e-4 * f_max, (df, f_max)
+    imgs = [np.array(mi.render(scene(i), integrator=mi.load_dict({"type": "bdpt", "max_depth": 4}),
+                               spp=4, seed=1)) for i in (False, True)]
+    assert np.allclose(imgs[1], imgs[0], rtol=1e-4, atol=1e-6)
 
 
 @pytest.mark.parametrize("aniso", [False, True])

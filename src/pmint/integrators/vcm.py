@@ -456,7 +456,7 @@ def _vertex_geometry(scene, partials: bool, transmission: bool) -> tuple:
                 varying |= type(obj) is not mi.Texture or obj.is_spatially_varying() or \
                     obj.class_name() not in _CONSTANT_TEXTURES
             elif isinstance(obj, mi.BSDF) and (type(obj) is not mi.BSDF or
-                                               obj.class_name() in ("BumpMap", "NormalMap")):
+                                               obj.class_name() in _PERTURBING):
                 tangents = varying = True          # written in Python, or a perturbed frame
     out = ("p", "n", "sh_frame" if tangents else "n_s", "wi")
     if varying or transmission:
@@ -1713,10 +1713,23 @@ def _smooth_transmissive(bsdf) -> mi.Bool:
 
 
 def _reads_uv_partials(scene) -> bool:
-    """Whether a BSDF of the scene reads dp_du, dp_dv (bump and normal maps: light vertices
-    then store them)."""
-    names = " ".join(str(s.bsdf()) for s in scene.shapes() if s.bsdf() is not None)
-    return "BumpMap" in names or "NormalMap" in names
+    """Whether a BSDF of the scene reads dp_du, dp_dv (bump and normal maps, at any depth of
+    a BSDF's hierarchy, and BSDFs written in Python: light vertices then store them).
+    Instances' shape groups count: the top-level shapes alone missed a bump map inside an
+    instance, whose light vertices then evaluated to 0 (dp_du = 0 spans no frame)."""
+    for shape, _, _ in scene_shapes(scene):
+        bsdf = shape.bsdf()
+        if bsdf is None:
+            continue
+        for obj in mi.traverse(bsdf).hierarchy:
+            if isinstance(obj, mi.BSDF) and (type(obj) is not mi.BSDF or
+                                             obj.class_name() in _PERTURBING):
+                return True
+    return False
+
+
+#: BSDFs that perturb the shading frame from dp_du and dp_dv.
+_PERTURBING = ("BumpMap", "NormalMap")
 
 
 #: Bits of the fixed-point sums of :func:`_add_in_any_order` (int64, one bit of headroom).
