@@ -446,17 +446,13 @@ def _vertex_geometry(scene, partials: bool, transmission: bool) -> tuple:
     at 256², kernel-history A/B in one process; test_vcm.py checks every BSDF, texture and
     spectrum line of the support matrix)."""
     tangents = varying = bool(partials)
-    for shape, _, _ in scene_shapes(scene):
-        bsdf = shape.bsdf()
-        if bsdf is None:
-            continue
+    for bsdf, objects in _scene_bsdfs(scene):
         tangents |= mi.has_flag(bsdf.flags(), mi.BSDFFlags.Anisotropic)
-        for obj in mi.traverse(bsdf).hierarchy:
+        for obj in objects:
             if isinstance(obj, mi.Texture):
                 varying |= type(obj) is not mi.Texture or obj.is_spatially_varying() or \
                     obj.class_name() not in _CONSTANT_TEXTURES
-            elif isinstance(obj, mi.BSDF) and (type(obj) is not mi.BSDF or
-                                               obj.class_name() in _PERTURBING):
+            elif _reads_partials(obj):
                 tangents = varying = True          # written in Python, or a perturbed frame
     out = ("p", "n", "sh_frame" if tangents else "n_s", "wi")
     if varying or transmission:
@@ -1717,19 +1713,31 @@ def _reads_uv_partials(scene) -> bool:
     a BSDF's hierarchy, and BSDFs written in Python: light vertices then store them).
     Instances' shape groups count: the top-level shapes alone missed a bump map inside an
     instance, whose light vertices then evaluated to 0 (dp_du = 0 spans no frame)."""
-    for shape, _, _ in scene_shapes(scene):
-        bsdf = shape.bsdf()
-        if bsdf is None:
-            continue
-        for obj in mi.traverse(bsdf).hierarchy:
-            if isinstance(obj, mi.BSDF) and (type(obj) is not mi.BSDF or
-                                             obj.class_name() in _PERTURBING):
-                return True
-    return False
+    return any(_reads_partials(obj) for _, objects in _scene_bsdfs(scene) for obj in objects)
 
 
 #: BSDFs that perturb the shading frame from dp_du and dp_dv.
 _PERTURBING = ("BumpMap", "NormalMap")
+
+
+def _reads_partials(obj) -> bool:
+    """Whether ``obj`` (an object of a BSDF's hierarchy) is a BSDF that may read dp_du and
+    dp_dv: a bump or normal map, or one written in Python."""
+    return isinstance(obj, mi.BSDF) and (type(obj) is not mi.BSDF or
+                                         obj.class_name() in _PERTURBING)
+
+
+def _scene_bsdfs(scene):
+    """(BSDF, the objects of its ``mi.traverse`` hierarchy) for each distinct BSDF of the
+    shapes the scene renders (instances' shape groups included): shapes that share a BSDF
+    share its Python object, and a traversal costs ~0.2 ms, so a scene of many shapes
+    traverses each BSDF once, not once per shape."""
+    seen = {}
+    for shape, _, _ in scene_shapes(scene):
+        bsdf = shape.bsdf()
+        if bsdf is not None and id(bsdf) not in seen:
+            seen[id(bsdf)] = bsdf               # (kept alive: ids stay unique)
+            yield bsdf, list(mi.traverse(bsdf).hierarchy)
 
 
 #: Bits of the fixed-point sums of :func:`_add_in_any_order` (int64, one bit of headroom).
