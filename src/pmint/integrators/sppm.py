@@ -514,8 +514,12 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
         #: Per-pixel mode in media: the volume kernel's statistics (sppm_media.py).
         self.state_volume = state_v = PixelState.new(n_px, rv0, 3) if per_pixel and media \
             else None
-        acc_sum, acc_sq = dr.zeros(Spectrum64, n_px), dr.zeros(Spectrum64, n_px)   # float64
-        dr.make_opaque(acc_sum, acc_sq)   # not literals, or iteration 2 compiles anew
+        acc_sum = acc_sq = None
+        if not per_pixel:
+            # Global mode's per-pixel sums of the iterations' estimates and their squares
+            # (float64; 48 B per pixel, so not allocated in the per-pixel mode).
+            acc_sum, acc_sq = dr.zeros(Spectrum64, n_px), dr.zeros(Spectrum64, n_px)
+            dr.make_opaque(acc_sum, acc_sq)   # not literals, or iteration 2 compiles anew
         self.partial = None
         fixed = (trace_visible_points(scene, film, seed, 0, self.max_depth,
                                       self.max_specular_depth, self.hide_emitters,
