@@ -4,12 +4,18 @@ Prints photon paths/s and rays/s of pmint's tracer, the rate of
 ``scene.ray_intersect`` (its ``.p`` evaluated: Dr.Jit leaves out the fields nothing reads; the
 target's baseline), of the same with every field stored, of a bare bounce (intersection, BSDF
 sample, next ray), and of ``ray_intersect_preliminary`` on as many random rays, and the
-ratios. Target (developers' brief): photon tracing at >= 80 % of Mitsuba's ray_intersect rate.
+ratios (each measurement once per turn, the ratios the median over the turns: this machine's
+speed changes by tens of percent within minutes). Target (developers' brief): photon tracing
+at >= 80 % of Mitsuba's ray_intersect rate. ``--ablate`` adds the pass with its records
+encoded but not stored, and without records, to show what the records cost.
 
-    .venv/bin/python bench/bench_tracing.py [--photons 2000000] [--scene cornell-box] [--history]
+    .venv/bin/python bench/bench_tracing.py [--photons 2000000] [--scene cornell-box]
+                                            [--repeats 5] [--history] [--ablate]
 """
 import argparse
+import logging
 import pathlib
+import statistics
 import time
 
 import pmint  # noqa: F401  (LLVM set-up before mitsuba)
@@ -48,49 +54,102 @@ def main():
     ap.add_argument("--photons", type=int, default=2_000_000)
     ap.add_argument("--scene", default="cornell-box")
     ap.add_argument("--variant", default="llvm_ad_rgb")
+    ap.add_argument("--repeats", type=int, default=5,
+                    help="turns: every measurement once per turn (ratios: median over turns)")
     ap.add_argument("--history", action="store_true",
                     help="also print where a pass's time goes (Dr.Jit's kernel history)")
+    ap.add_argument("--ablate", action="store_true",
+                    help="also time the pass with its records encoded but not stored, and "
+                         "with no records at all (patches pmint.tracing.photons._bounce)")
     a = ap.parse_args()
     mi.set_variant(a.variant)
+    from pmint.tracing import photons
     from pmint.tracing.photons import trace_photons
 
     scene = mi.load_file(str(ROOT / "scenes" / f"{a.scene}.xml"), res="16", integrator="path")
     # Warm-up (kernel compilation is not what we measure).
     trace_photons(scene, 10_000, seed=99)
-    t_trace, pm = clock(lambda: trace_photons(scene, a.photons, seed=1).position)
     pm = trace_photons(scene, a.photons, seed=1)
-    n_rays = pm.n_rays
+    n_rays, n_rec = pm.n_rays, len(pm)
+    del pm
     ray = random_rays(scene, n_rays)
     scene.ray_intersect(random_rays(scene, 1000))
-    t_full, _ = clock(lambda: scene.ray_intersect(ray).p)
-    t_pre, _ = clock(lambda: scene.ray_intersect_preliminary(ray).t)
-    # Every field of the SurfaceInteraction stored (above, Dr.Jit drops the fields that .p
-    # does not need: the target's baseline), and the least a photon bounce does: intersect,
-    # sample the BSDF there, spawn the next ray.
-    t_all, _ = clock(lambda: scene.ray_intersect(ray))
     ctx = mi.BSDFContext(mi.TransportMode.Importance)
 
     def bounce():
+        # The least a photon bounce does: intersect, sample the BSDF there, spawn the next ray.
         si = scene.ray_intersect(ray)
         u = mi.PCG32(dr.width(ray.o))
         bs, w = si.bsdf().sample(ctx, si, u.next_float32(),
                                  mi.Point2f(u.next_float32(), u.next_float32()), si.is_valid())
         return si.p, si.spawn_ray(si.to_world(bs.wo)), w
-    t_bounce, _ = clock(bounce)
-    print(f"scene {a.scene}, variant {a.variant}, {dr.thread_count()} threads")
+
+    bounce_of = photons._bounce
+
+    def ablated(encode: bool):
+        """The pass with its bounce's records kept nowhere (``encode``: still computed)."""
+        def fn(k, state, rng, active):
+            b = bounce_of(k, state, rng, active)
+            if not encode:
+                z = dr.zeros(mi.UInt32, dr.width(b.keep))
+                b.rec = [mi.Point3f(mi.Float(z)), z, z, z]
+            b.keep = dr.zeros(mi.Bool, dr.width(b.keep))
+            return b
+        return fn
+
+    def tracing(bounce_fn=None):
+        def fn():
+            photons._bounce = bounce_fn or bounce_of
+            quiet = logging.getLogger("pmint").level
+            if bounce_fn is not None:   # (its pass stores nothing, which pmint warns about)
+                logging.getLogger("pmint").setLevel(logging.ERROR)
+            try:
+                return trace_photons(scene, a.photons, seed=1).position
+            finally:
+                photons._bounce = bounce_of
+                logging.getLogger("pmint").setLevel(quiet)
+        return fn
+
+    # name: (function, rays it casts)
+    cases = {"tracing": (tracing(), n_rays),
+             "ray_intersect": (lambda: scene.ray_intersect(ray).p, n_rays),
+             # Every field stored (above, Dr.Jit drops the fields that .p does not need: the
+             # target's baseline), a bare bounce, and the preliminary intersection.
+             "every field": (lambda: scene.ray_intersect(ray), n_rays),
+             "+ BSDF sample": (bounce, n_rays),
+             "preliminary": (lambda: scene.ray_intersect_preliminary(ray).t, n_rays)}
+    if a.ablate:
+        cases["not stored"] = (tracing(ablated(True)), n_rays)
+        cases["no records"] = (tracing(ablated(False)), n_rays)
+    for fn, _ in cases.values():
+        clock(fn, 1)
+    # In turns, so that the machine's changing load hits every measurement alike.
+    times = {name: [] for name in cases}
+    for _ in range(max(a.repeats, 1)):
+        for name, (fn, _) in cases.items():
+            times[name].append(clock(fn, 1)[0])
+    med = {name: statistics.median(t) for name, t in times.items()}
+    ratio = lambda name: statistics.median(b / t for t, b in zip(times["tracing"], times[name]))
+    print(f"scene {a.scene}, variant {a.variant}, {dr.thread_count()} threads, "
+          f"median of {a.repeats} turns")
+    t_trace = med["tracing"]
     print(f"photon tracing : {a.photons / t_trace / 1e6:6.2f} M paths/s, {n_rays / t_trace / 1e6:6.2f} M rays/s "
-          f"({n_rays / a.photons:.2f} rays/path, {len(pm) / a.photons:.2f} records/path)")
-    print(f"ray_intersect  : {n_rays / t_full / 1e6:6.2f} M rays/s (SurfaceInteraction, its .p evaluated)")
-    print(f"  every field  : {n_rays / t_all / 1e6:6.2f} M rays/s (the whole SurfaceInteraction stored)")
-    print(f"  + BSDF sample: {n_rays / t_bounce / 1e6:6.2f} M rays/s (intersect, bsdf.sample, spawn: "
-          f"a bounce without records or roulette)")
-    print(f"preliminary    : {n_rays / t_pre / 1e6:6.2f} M rays/s")
-    print(f"ratio tracing / ray_intersect      : {t_full / t_trace:.2f}  (target >= 0.8)")
-    print(f"ratio tracing / every field        : {t_all / t_trace:.2f}")
-    print(f"ratio tracing / + BSDF sample      : {t_bounce / t_trace:.2f}")
-    print(f"ratio tracing / preliminary        : {t_pre / t_trace:.2f}")
+          f"({n_rays / a.photons:.2f} rays/path, {n_rec / a.photons:.2f} records/path)")
+    what = {"ray_intersect": "(SurfaceInteraction, its .p evaluated)",
+            "every field": "(the whole SurfaceInteraction stored)",
+            "+ BSDF sample": "(intersect, bsdf.sample, spawn: a bounce without records or roulette)",
+            "preliminary": "",
+            "not stored": "(photon tracing, its records encoded but not stored)",
+            "no records": "(photon tracing without records)"}
+    for name in cases:
+        if name != "tracing":
+            print(f"{name:15s}: {n_rays / med[name] / 1e6:6.2f} M rays/s {what[name]}".rstrip())
+    for name in cases:
+        if name != "tracing":
+            tgt = "  (target >= 0.8)" if name == "ray_intersect" else ""
+            print(f"ratio tracing / {name:18s}: {ratio(name):.2f}{tgt}")
     if a.history:
-        kernel_breakdown(lambda: trace_photons(scene, a.photons, seed=1).position)
+        kernel_breakdown(tracing())
 
 
 def kernel_breakdown(fn, top=8):
