@@ -91,8 +91,7 @@ def main():
         def fn(k, state, rng, active):
             b = bounce_of(k, state, rng, active)
             if not encode:
-                z = dr.zeros(mi.UInt32, dr.width(b.keep))
-                b.rec = [mi.Point3f(mi.Float(z)), z, z, z]
+                b.rec = [dr.zeros(type(x), dr.width(b.keep)) for x in b.rec]
             b.keep = dr.zeros(mi.Bool, dr.width(b.keep))
             return b
         return fn
@@ -110,23 +109,23 @@ def main():
                 logging.getLogger("pmint").setLevel(quiet)
         return fn
 
-    # name: (function, rays it casts)
-    cases = {"tracing": (tracing(), n_rays),
-             "ray_intersect": (lambda: scene.ray_intersect(ray).p, n_rays),
+    # Each casts n_rays rays (the ablated passes too: the same paths).
+    cases = {"tracing": tracing(),
+             "ray_intersect": lambda: scene.ray_intersect(ray).p,
              # Every field stored (above, Dr.Jit drops the fields that .p does not need: the
              # target's baseline), a bare bounce, and the preliminary intersection.
-             "every field": (lambda: scene.ray_intersect(ray), n_rays),
-             "+ BSDF sample": (bounce, n_rays),
-             "preliminary": (lambda: scene.ray_intersect_preliminary(ray).t, n_rays)}
+             "every field": lambda: scene.ray_intersect(ray),
+             "+ BSDF sample": bounce,
+             "preliminary": lambda: scene.ray_intersect_preliminary(ray).t}
     if a.ablate:
-        cases["not stored"] = (tracing(ablated(True)), n_rays)
-        cases["no records"] = (tracing(ablated(False)), n_rays)
-    for fn, _ in cases.values():
+        cases["not stored"] = tracing(ablated(True))
+        cases["no records"] = tracing(ablated(False))
+    for fn in cases.values():
         clock(fn, 1)
     # In turns, so that the machine's changing load hits every measurement alike.
     times = {name: [] for name in cases}
     for _ in range(max(a.repeats, 1)):
-        for name, (fn, _) in cases.items():
+        for name, fn in cases.items():
             times[name].append(clock(fn, 1)[0])
     med = {name: statistics.median(t) for name, t in times.items()}
     ratio = lambda name: statistics.median(b / t for t, b in zip(times["tracing"], times[name]))
