@@ -433,7 +433,7 @@ _CONSTANT_TEXTURES = ("UniformSpectrum", "SRGBReflectanceSpectrum", "RegularSpec
                       "IrregularSpectrum", "BlackBodySpectrum", "D65Spectrum")
 
 
-def _vertex_geometry(scene, partials: bool, transmission: bool) -> tuple:
+def _vertex_geometry(scene, partials: bool, transmission: bool, bsdfs=None) -> tuple:
     """The geometry fields (:class:`LightVertices`) a light vertex's record needs in
     ``scene``: the shading frame's tangents only where a BSDF is anisotropic (else the
     shading normal, 3 floats instead of 9), uv and prim_index (and the shape) only where a
@@ -444,9 +444,10 @@ def _vertex_geometry(scene, partials: bool, transmission: bool) -> tuple:
     keep them all. Without tangents and uv a Cornell-box record is 24 floats instead of 32
     (six packets to write and to gather instead of eight: 2-6 % off a vcm or bdpt iteration
     at 256², kernel-history A/B in one process; test_vcm.py checks every BSDF, texture and
-    spectrum line of the support matrix)."""
+    spectrum line of the support matrix). ``bsdfs``: :func:`_scene_bsdfs` of the scene, if
+    the caller has walked it already."""
     tangents = varying = bool(partials)
-    for bsdf, objects in _scene_bsdfs(scene):
+    for bsdf, objects in _scene_bsdfs(scene) if bsdfs is None else bsdfs:
         tangents |= mi.has_flag(bsdf.flags(), mi.BSDFFlags.Anisotropic)
         for obj in objects:
             if isinstance(obj, mi.Texture):
@@ -675,9 +676,10 @@ class VCM(mi.SamplingIntegrator):
             # (kept from an earlier render of as many paths: no pass traced twice)
             self._capacity = None
             self._buffer_for = n_light
-        self._partials = _reads_uv_partials(scene)
+        bsdfs = list(_scene_bsdfs(scene))   # (one walk of the BSDF hierarchies for both)
+        self._partials = _reads_uv_partials(scene, bsdfs)
         self._transmission = _has_smooth_transmission(scene)
-        self._geometry = _vertex_geometry(scene, self._partials, self._transmission)
+        self._geometry = _vertex_geometry(scene, self._partials, self._transmission, bsdfs)
         self._media = scene_media(scene)
         self._center = mi.ScalarPoint3f(feat.center)
         rv1 = None
@@ -1708,12 +1710,14 @@ def _smooth_transmissive(bsdf) -> mi.Bool:
         mi.has_flag(bsdf.flags(), mi.BSDFFlags.DiffuseTransmission)
 
 
-def _reads_uv_partials(scene) -> bool:
+def _reads_uv_partials(scene, bsdfs=None) -> bool:
     """Whether a BSDF of the scene reads dp_du, dp_dv (bump and normal maps, at any depth of
     a BSDF's hierarchy, and BSDFs written in Python: light vertices then store them).
     Instances' shape groups count: the top-level shapes alone missed a bump map inside an
-    instance, whose light vertices then evaluated to 0 (dp_du = 0 spans no frame)."""
-    return any(_reads_partials(obj) for _, objects in _scene_bsdfs(scene) for obj in objects)
+    instance, whose light vertices then evaluated to 0 (dp_du = 0 spans no frame).
+    ``bsdfs``: :func:`_scene_bsdfs` of the scene, if the caller has walked it already."""
+    walk = _scene_bsdfs(scene) if bsdfs is None else bsdfs
+    return any(_reads_partials(obj) for _, objects in walk for obj in objects)
 
 
 #: BSDFs that perturb the shading frame from dp_du and dp_dv.
