@@ -1,11 +1,15 @@
 """photonmapper under a max_depth limit: render time with the per-limit irradiance cache
-against the direct final-gather estimates, and against Mitsuba's ``path``, in one process.
+against the direct final-gather estimates, the camera pass as symbolic loops against its
+wavefront walk, and against Mitsuba's ``path``, in one process.
 
 Under a ``max_depth`` that leaves photons out, every estimate counts only photons short
 enough. Since 2026-12-24 the irradiance cache then holds E per photon-depth limit
 (``PhotonMapper.cache_limits``); before, final gathering fell back to a fixed-radius photon
 estimate per gather hit (what ``gather_lookup=radius`` still does, so it stands in for the
-old code here). Each configuration renders once untimed (kernel compilation), then
+old code here). Since 2026-12-24 too, the camera pass and the final-gather chains walk as
+symbolic loops under a limit as well (each shaded vertex with its own photon-depth limit);
+``walk`` is the wavefront walk they took before (one shading batch per walk depth, a
+kernel per bounce), the integrator's ``_chain_loops`` switched off. Each configuration renders once untimed (kernel compilation), then
 ``--repeats`` times taking turns; the medians of the per-turn ratios are printed, then
 where one more render of each photonmapper configuration spends its kernel time (Dr.Jit's
 kernel history: launches, total, the ``--kernels`` largest).
@@ -60,9 +64,11 @@ def main():
             "cache": mi.load_dict({"type": "photonmapper", "max_depth": a.max_depth}),
             "radius": mi.load_dict({"type": "photonmapper", "max_depth": a.max_depth,
                                     "gather_lookup": "radius"}),
+            "walk": mi.load_dict({"type": "photonmapper", "max_depth": a.max_depth}),
             "path": mi.load_dict({"type": "path", "max_depth": a.max_depth}),
         }
-        spp = {"cache": a.spp, "radius": a.spp, "path": 1}
+        integ["walk"]._chain_loops = False
+        spp = {"cache": a.spp, "radius": a.spp, "walk": a.spp, "path": 1}
         for k in integ:
             timed(scene, integ[k], spp[k], 0)
         t = {k: [] for k in integ}
@@ -73,11 +79,12 @@ def main():
         lim = len(pm.stats["cache_limits"])
         rel = lambda x, y: statistics.median(p / q for p, q in zip(t[x], t[y]))  # noqa: E731
         print(f"  {name:22s} cache {statistics.median(t['cache']):6.2f} s  radius "
-              f"{statistics.median(t['radius']):6.2f} s  (radius/cache {rel('radius', 'cache'):.2f}x; "
+              f"{statistics.median(t['radius']):6.2f} s  (radius/cache {rel('radius', 'cache'):.2f}x)  "
+              f"walk {statistics.median(t['walk']):6.2f} s  (walk/cache {rel('walk', 'cache'):.2f}x; "
               f"{'limited, ' + str(lim) + ' cache limits' if pm._limited else 'not limited'}); "
               f"path 1 spp {statistics.median(t['path']) * 1e3:.0f} ms: cache render = "
               f"{rel('cache', 'path'):.1f} path spp")
-        for k in ("cache", "radius") if a.kernels else ():
+        for k in ("cache", "radius", "walk") if a.kernels else ():
             dr.kernel_history()
             dr.set_flag(dr.JitFlag.KernelHistory, True)
             try:

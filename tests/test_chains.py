@@ -146,7 +146,8 @@ def test_stages_match_the_walk(name):
     """delta_chain_stages (the photonmapper's camera pass and final-gather chains as stages
     of symbolic loops) against walk_delta_chain with the same callbacks (Jensen's split:
     every non-delta vertex shaded, its delta lobe followed too): per lane the same random
-    numbers in the same order, so the same emission and shaded sums up to float rounding.
+    numbers in the same order, so the same emission and shaded sums up to float rounding
+    (the shaded value depends on the vertex's walk depth, which the stages pass per lane).
     On the plastic floor the reflections go on in a second stage."""
     from pmint.tracing.chains import delta_chain_stages
     scene = load_scene(name, res=32) if name != "plastic-box" else _plastic_box()
@@ -157,18 +158,18 @@ def test_stages_match_the_walk(name):
     out = {k: (dr.zeros(mi.Spectrum, n), dr.zeros(mi.Spectrum, n)) for k in ("walk", "stages")}
     stages = []
 
-    def value(si, b):
-        return b * (1.0 + 0.25 * si.p.x + 0.1 * si.p.y)
+    def value(si, b, depth):
+        return b * (1.0 + 0.25 * si.p.x + 0.1 * si.p.y + 0.5 * mi.Float(depth))
 
     def on_hit(depth, si, b, lanes, active):
         add_at(out["walk"][0], b * si.emitter(scene).eval(si, active), lanes)
 
     def on_smooth(depth, si, b, lanes, medium):
-        add_at(out["walk"][1], value(si, b), lanes)
+        add_at(out["walk"][1], value(si, b, dr.opaque(mi.UInt32, depth)), lanes)
 
-    def on_smooth_stage(stage, si, b, lanes):
+    def on_smooth_stage(stage, si, b, lanes, depth):
         stages.append(stage)
-        add_at(out["stages"][1], value(si, b), lanes)
+        add_at(out["stages"][1], value(si, b, depth), lanes)
 
     walk_delta_chain(scene, ray, beta, dr.arange(mi.UInt32, n), RNG(n, seed), 8,
                      on_hit=on_hit, on_smooth=on_smooth)
@@ -179,6 +180,40 @@ def test_stages_match_the_walk(name):
     np.testing.assert_allclose(s2, s1, rtol=1e-5, atol=1e-6)
     assert s1.sum() > 0 and e1.sum() > 0
     assert (max(stages) >= 1) == (name == "plastic-box"), stages
+
+
+@pytest.mark.parametrize("name", ["cornell-box-spheres", "plastic-box"])
+def test_stages_walk_depth_per_lane(name):
+    """delta_chain_stages with a walk depth per lane (``lane_walk``: the photonmapper's
+    final-gather chains under max_depth) gives each lane what the stages with that walk
+    depth for every lane give it: the same random numbers, so the same emission and shaded
+    sums up to float rounding; the lanes of walk 0 see one vertex each."""
+    from pmint.tracing.chains import delta_chain_stages
+    scene = load_scene(name, res=32) if name != "plastic-box" else _plastic_box()
+    film = Film(scene.sensors()[0])
+    seed, spp = 5, 2
+    _, ray, beta, _ = film.camera_rays(seed, 0, spp)
+    n = film.n_pixels * spp
+    walks = np.random.default_rng(0).integers(0, 4, n).astype(np.uint32)
+
+    def run(walk, lane_walk=None):
+        e, s = dr.zeros(mi.Spectrum, n), dr.zeros(mi.Spectrum, n)
+
+        def on_smooth(stage, si, b, lanes, depth):
+            add_at(s, b * (1.0 + 0.25 * si.p.x + 0.5 * mi.Float(depth)), lanes)
+        delta_chain_stages(scene, ray, beta, dr.arange(mi.UInt32, n), RNG(n, seed), walk, False,
+                           lambda x, lanes: add_at(e, x, lanes), on_smooth, lane_walk)
+        return np.array(e), np.array(s)
+
+    e, s = run(3, mi.UInt32(walks))
+    for w in range(4):
+        e_w, s_w = run(w)
+        sel = walks == w
+        np.testing.assert_allclose(e[:, sel], e_w[:, sel], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(s[:, sel], s_w[:, sel], rtol=1e-5, atol=1e-6)
+    # and the walk depth matters here: lanes of walk 0 and walk 3 differ
+    e0, s0 = run(0)
+    assert np.abs(s0[:, walks == 3] - s[:, walks == 3]).max() > 1e-3
 
 
 def test_a_loops_random_stream_read_later_runs_no_kernel():

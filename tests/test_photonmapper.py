@@ -520,7 +520,44 @@ def test_cache_irradiance_per_photon_depth_limit():
     cache = maps["irradiance_cache"]
     assert pm._limited and pm.stats["cache_limits"] == cache.limits
     assert cache.limits == tuple(range(max(1, pm.limit_reach()), 5)) == (1, 2, 3, 4)
-    assert len(cache.limit_codes) == 4
+    m = len(cache)
+    assert dr.width(cache.level_codes) == 5 * m
+    assert cache.deepest == int(dr.max(maps["global_map"].depth)[0]) <= 5
+    np.testing.assert_array_equal(np.asarray(cache.level_codes)[4 * m:],
+                                  np.asarray(cache.irradiance_code))
+
+
+def test_cache_lookup_per_lane_limits():
+    """cache_lookup with a photon-depth limit per query (the photonmapper's stages mix walk
+    depths in one batch) gives each lane what the lookup of its limit alone gives, bit for
+    bit; a limit at or above the deepest photon is E of all photons, and a lane whose limit
+    the cache lacks (0, or one between its limits and the deepest photon) finds nothing."""
+    from pmint.estimators import cache_lookup
+    scene = load_scene("cornell-box", res=8)
+    pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000, "caustic_photons": 0,
+                       "max_depth": 7})
+    maps = pm.build_maps(scene, 2)
+    cache = maps["irradiance_cache"]
+    assert cache.limits == (1, 2, 3, 4, 5) and cache.deepest == 6
+    q = cache.position
+    nq = cache.normal
+    n = dr.width(q)
+    choices = np.array([0, 1, 2, 3, 4, 5, 6, 9])
+    lim_np = choices[np.random.default_rng(1).integers(0, len(choices), n)]
+    E, w = cache_lookup(cache, q, nq, True, mi.UInt32(lim_np.astype(np.uint32)))
+    E, w = np.asarray(E), np.asarray(w)
+    assert (w[lim_np == 0] == 0).all() and (E[:, lim_np == 0] == 0).all()
+    for m in (1, 2, 3, 4, 5, 6, 9):
+        E_m, w_m = cache_lookup(cache, q, nq, True, m if m in cache.limits else None)
+        sel = lim_np == m
+        assert sel.sum() > 100
+        np.testing.assert_array_equal(E[:, sel], np.asarray(E_m)[:, sel])
+        np.testing.assert_array_equal(w[sel], np.asarray(w_m)[sel])
+        assert (w[sel] > 0).mean() > 0.9
+    E_1 = np.asarray(cache_lookup(cache, q, nq, True, 1)[0])
+    assert (E_1[0] < np.asarray(cache_lookup(cache, q, nq, True, None)[0])[0]).mean() > 0.5
+    with pytest.raises(ValueError, match="photon-depth limit 0"):
+        cache_lookup(cache, q, nq, True, 0)
 
 
 def test_cache_points_at_mean_density_read_every_photon():
@@ -590,12 +627,14 @@ def test_shading_in_chunks_covers_every_vertex_once(monkeypatch):
     np.testing.assert_array_equal(np.array(out), np.array(mark(si)))
 
 
-def test_second_render_compiles_no_kernel():
+@pytest.mark.parametrize("max_depth", [-1, 10])
+def test_second_render_compiles_no_kernel(max_depth):
     """A second render (another seed: other photon counts, cache sizes, irradiance scale and
     walk lengths; other spp: other batch widths) reuses every kernel of the first, on a scene
     with glass, mirrors and final gathering through them: no count, size or scale is baked
-    into a kernel. Compared by IR hash (Dr.Jit's cache_hit is also true for kernels an
-    earlier process left in its disk cache)."""
+    into a kernel; under max_depth 10 neither the longest photon nor the cache's levels.
+    Compared by IR hash (Dr.Jit's cache_hit is also true for kernels an earlier process
+    left in its disk cache)."""
     import gc
     gc.collect()
     scene = load_scene("cornell-box-spheres", res=8)
@@ -603,7 +642,8 @@ def test_second_render_compiles_no_kernel():
     # estimates is the density radius, which the stored photon count (the seed) sets, not
     # the global_lookup_radius cap (at 6 K it was the cap, and a radius baked in as a
     # literal, one compile per render, went unseen).
-    props = {"type": "photonmapper", "global_photons": 40_000, "caustic_photons": 6_000}
+    props = {"type": "photonmapper", "global_photons": 40_000, "caustic_photons": 6_000,
+             "max_depth": max_depth}
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     try:
         dr.kernel_history()
@@ -642,18 +682,25 @@ def _plastic_floor_room():
     })
 
 
-@pytest.mark.parametrize("name", ["plastic-floor", "cornell-box-spheres"])
-def test_camera_stages_match_the_wavefront_walk(name):
+@pytest.mark.parametrize("name,max_depth", [("plastic-floor", -1), ("cornell-box-spheres", -1),
+                                            ("plastic-floor", 4), ("cornell-box-spheres", 7),
+                                            ("pool", 6)])
+def test_camera_stages_match_the_wavefront_walk(name, max_depth):
     """The camera pass as symbolic loops (camera_stages: to the first non-delta vertex, a
     shading batch, and on through the delta lobes of vertices that have both: the smooth
     plastic floor, in a second stage) estimates what the wavefront walk does: per-pixel means of
     the two over the same photon maps agree within their standard errors (the shading draws
-    other random numbers)."""
+    other random numbers). Under a max_depth that leaves photons out, the stages' batches
+    mix walk depths, so each vertex, final-gather hit and chain vertex carries its own
+    photon-depth limit (per-lane cache levels): the same estimates as the wavefront's
+    batches of one limit each (max_depth 4 on the plastic floor: walk depth 3 reaches
+    vertices with no segment left, which the stages drop)."""
     from pmint.integrators.common import Film
     scene = _plastic_floor_room() if name == "plastic-floor" else load_scene(name, res=16)
     pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000,
-                       "caustic_photons": 20_000})
+                       "caustic_photons": 20_000, "max_depth": max_depth})
     maps = pm.build_maps(scene, 1)
+    assert pm._limited == (max_depth != -1)
     film = Film(scene.sensors()[0])
     count = 1024
     out = {}
@@ -672,7 +719,8 @@ def test_camera_stages_match_the_wavefront_walk(name):
     assert np.abs(zs).max() < 3.0, zs
 
 
-def test_limit_reach_is_the_smallest_photon_depth_limit_the_shading_uses(monkeypatch):
+@pytest.mark.parametrize("loops", [True, False])
+def test_limit_reach_is_the_smallest_photon_depth_limit_the_shading_uses(monkeypatch, loops):
     """limit_reach (below which no stored photon may be for max_depth to limit nothing) is
     the smallest photon-depth limit any estimate of a limited camera pass asks for: the
     deepest camera vertex's final-gather hit at the end of its longest delta chain
@@ -685,11 +733,16 @@ def test_limit_reach_is_the_smallest_photon_depth_limit_the_shading_uses(monkeyp
                        "gather_lookup": "radius"})
     maps = pm.build_maps(scene, 1)
     pm._limited = True        # (here the photons are short enough for it to be off)
+    pm._chain_loops = loops
     seen = []
     estimate = PhotonMapper.estimate
 
     def spy(self, maps, which, si, active=True, gather=False, photon_depth=None):
-        seen.append(photon_depth)
+        if isinstance(photon_depth, mi.UInt32):   # (the loops: one limit per lane)
+            on = np.asarray(active & dr.full(mi.Bool, True, dr.width(photon_depth)))
+            seen.extend(np.unique(np.asarray(photon_depth)[on]).tolist())
+        else:
+            seen.append(photon_depth)
         return estimate(self, maps, which, si, active, gather, photon_depth)
     monkeypatch.setattr(PhotonMapper, "estimate", spy)
     pm.camera_pass(scene, Film(scene.sensors()[0]), maps, 7, 0, 256)
@@ -701,7 +754,7 @@ def test_a_max_depth_no_photon_reaches_limits_nothing():
     """max_depth 64 (the scenes' own) on the glass/mirror box: no stored photon is long
     enough for any estimate's limit to leave it out, so the render is the unlimited one
     (irradiance cache, symbolic loops) and says so; max_depth 12 still limits (a cache of
-    per-limit irradiance, a kernel per bounce)."""
+    per-limit irradiance, each shaded vertex with its own limit in the loops)."""
     scene = load_scene("cornell-box-spheres", res=16)
     pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000,
                        "caustic_photons": 20_000, "max_depth": 64})
@@ -714,6 +767,6 @@ def test_a_max_depth_no_photon_reaches_limits_nothing():
     pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000,
                        "caustic_photons": 20_000, "max_depth": 12})
     maps = pm.build_maps(scene, 1)
-    assert pm._limited and not pm.chain_loops() and pm.segments_left(3) == 9
+    assert pm._limited and pm.chain_loops() and pm.segments_left(3) == 9
     assert "depth_limits" not in pm.stats["left_out"]
     assert maps["irradiance_cache"].limits == pm.cache_limits() == tuple(range(1, 11))

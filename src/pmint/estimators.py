@@ -144,13 +144,16 @@ def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
     """Σ_p w_p f_r(x, ω_p, ω_o) Φ_p / (∫w dA) at ``si`` over the photons within ``radius``.
 
     ``radius`` is a python float or per-lane mi.Float. ``max_depth``: only photons of at
-    most that many segments from the light (a path-length limit). ``transmission``,
-    ``lambertian``, ``only_lambertian``: see :func:`photon_term`. Returns (L_r, count).
+    most that many segments from the light (a path-length limit; an int, or ``mi.UInt32``
+    per lane). ``transmission``, ``lambertian``, ``only_lambertian``: see
+    :func:`photon_term`. Returns (L_r, count).
     """
     if isinstance(radius, (int, float)):
         radius = dr.opaque(mi.Float, float(radius))  # a literal would recompile per value
     r2 = dr.square(mi.Float(radius))
-    depth_limit = None if max_depth is None else dr.opaque(mi.UInt32, max(int(max_depth), 0))
+    depth_limit = None if max_depth is None else \
+        dr.opaque(mi.UInt32, max(max_depth, 0)) if isinstance(max_depth, int) else \
+        mi.UInt32(max_depth)
     term = photon_term(photons, si, bsdf, depth_limit, transmission, lambertian,
                        only_lambertian)
 
@@ -167,7 +170,7 @@ def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
 
 def knn_radiance(photons, grid, si, bsdf, k: int, r_max: float, min_photons: int,
                  kernel: str = "box", active=True, r_guess: float | None = None,
-                 max_depth: int | None = None, transmission: bool = False,
+                 max_depth=None, transmission: bool = False,
                  lambertian: bool = False, only_lambertian: bool = False):
     """The seed's RadianceEstimate: k nearest photons within r_max, zero below ``min_photons``.
 
@@ -242,21 +245,56 @@ class IrradianceCache:
     scale: object      # opaque mi.Float: the codes' scale (tracing/records.encode_flux)
     grid: object       # HashGrid over the points (index-free: the arrays are in its order)
     radius: float      # lookup radius (about `points_per_lookup` points at mean density)
-    #: Photon-depth limits m with an irradiance of their own: ``limit_codes[i]`` codes E from
-    #: the photons of at most ``limits[i]`` segments (max_depth's estimates), same scale.
+    #: Photon-depth limits m with an irradiance of their own (max_depth's estimates): level i
+    #: of ``level_codes`` codes E from the photons of at most ``limits[i]`` segments, and
+    #: level len(limits) E of all photons (= ``irradiance_code``), same scale; level i of
+    #: point j at ``i * len(self) + j``, so a per-lane limit is one gather per point.
     limits: tuple = ()
-    limit_codes: tuple = ()
+    level_codes: object = None
+    #: Segments of the longest photon the map holds: a limit at or above counts all of them.
+    deepest: int = 0
+
+    def __len__(self) -> int:
+        return dr.width(self.normal_code)
 
     @property
     def normal(self) -> mi.Normal3f:
         return oct_decode(self.normal_code, CACHE_NORMAL_BITS)
 
-    def irradiance(self, j, active=True, limit=None) -> mi.Spectrum:
-        """E at cache points ``j`` (decoded); ``limit``: of the photons of at most that many
-        segments (one of :attr:`limits`; None: of all)."""
-        codes = self.irradiance_code if limit is None else \
-            self.limit_codes[self.limits.index(limit)]
-        code = dr.gather(type(codes), codes, j, active)
+    def level_offset(self, limit, active=True):
+        """(offset, covered) of photon-depth limits ``limit`` (an int or ``mi.UInt32`` per
+        lane; None: all photons): the ``level_codes`` offset of each limit's E
+        (:meth:`irradiance`), and whether the cache holds E of that limit: it is one of
+        :attr:`limits` or at least :attr:`deepest` (E of all photons, bit for bit). An int
+        limit the cache lacks raises ``ValueError``."""
+        if limit is None:
+            return None, mi.Bool(active)
+        if isinstance(limit, int):
+            if limit in self.limits:
+                return dr.opaque(mi.UInt32, self.limits.index(limit) * len(self)), \
+                    mi.Bool(active)
+            if limit >= self.deepest:
+                return None, mi.Bool(active)
+            raise ValueError(f"IrradianceCache: no irradiance of photon-depth limit {limit} "
+                             f"(limits {self.limits}, deepest photon {self.deepest})")
+        limit = mi.UInt32(limit)
+        every = limit >= dr.opaque(mi.UInt32, self.deepest)
+        if not self.limits:
+            return None, mi.Bool(active) & every
+        level = dr.full(mi.UInt32, len(self.limits) + 1, dr.width(limit))   # (not held)
+        for i, m in enumerate(self.limits):
+            level = dr.select(limit == dr.opaque(mi.UInt32, m), i, level)
+        level = dr.select(every, len(self.limits), level)
+        covered = mi.Bool(active) & (level <= len(self.limits))
+        return dr.select(covered, level, 0) * dr.opaque(mi.UInt32, len(self)), covered
+
+    def irradiance(self, j, active=True, offset=None) -> mi.Spectrum:
+        """E at cache points ``j`` (decoded); ``offset`` (:meth:`level_offset`): E of that
+        photon-depth limit (None: of all photons)."""
+        if offset is None:
+            code = dr.gather(type(self.irradiance_code), self.irradiance_code, j, active)
+        else:
+            code = dr.gather(type(self.level_codes), self.level_codes, offset + j, active)
         return decode_flux(code, self.scale)
 
 
@@ -470,23 +508,34 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     code, *codes = grid.permute([oct_encode(n_o, CACHE_NORMAL_BITS)] + codes)
     dr.eval(code, codes)
     grid.release_order()
+    level_codes = None
+    if limits:
+        # Levels: E_m per limit, then E (IrradianceCache.level_offset).
+        level_codes = dr.zeros(type(codes[0]), m * len(codes))
+        for i, c in enumerate(codes[1:] + codes[:1]):
+            dr.scatter(level_codes, c, dr.arange(mi.UInt32, m) + dr.opaque(mi.UInt32, i * m))
+        dr.eval(level_codes)
+    deepest = int(dr.max(photons.depth)[0])
     return IrradianceCache(grid.points, code, codes[0], scale, grid, radius, limits,
-                           tuple(codes[1:]))
+                           level_codes, deepest)
 
 
 def cache_lookup(cache: IrradianceCache, p, n_view, active=True, limit=None):
     """(ΣE, count): the irradiance of the cache points within the lookup radius of ``p``
     whose normal is within ~45° of ``n_view``, in the order the queries come (one range
     query: may run inside a symbolic loop). ``limit``: the irradiance of the photons of at
-    most that many segments (one of ``cache.limits``; None: all)."""
+    most that many segments (an int or ``mi.UInt32`` per query; None: all): lanes whose limit
+    the cache does not hold (:meth:`IrradianceCache.level_offset`) find nothing."""
+    offset, covered = cache.level_offset(limit, active)
+
     def average(j, d2, mask):
         nj = oct_decode(dr.gather(mi.UInt32, cache.normal_code, j, mask), CACHE_NORMAL_BITS)
         ok = mask & (dr.dot(nj, n_view) > 0.7)
-        return (dr.select(ok, cache.irradiance(j, ok, limit), 0.0),
+        return (dr.select(ok, cache.irradiance(j, ok, offset), 0.0),
                 dr.select(ok, 1.0, 0.0))
 
     (E, w), _ = cache.grid.range_query(p, cache.radius, average,
-                                       (mi.Spectrum(0.0), mi.Float(0.0)), active)
+                                       (mi.Spectrum(0.0), mi.Float(0.0)), covered)
     return E, w
 
 
@@ -511,7 +560,9 @@ def cached_radiance(cache: IrradianceCache, si, bsdf, active=True, limit=None):
     perm = cache.grid.coherent_order(p)
     g = lambda x: dr.gather(type(x), x, perm)  # noqa: E731
     p_s, n_s, act_s = g(p), g(n_view), g(act)
-    dr.eval(p_s, n_s, act_s)   # read by every iteration of the query: stored, not re-gathered
+    if limit is not None and not isinstance(limit, int):
+        limit = g(mi.UInt32(limit))   # (per lane: in the queries' order too)
+    dr.eval(p_s, n_s, act_s, limit)   # read by every iteration of the query: stored
     E_s, w_s = cache_lookup(cache, p_s, n_s, act_s, limit)
     E, w = dr.zeros(mi.Spectrum, n), dr.zeros(mi.Float, n)
     dr.scatter(E, E_s, perm)

@@ -154,7 +154,8 @@ class PhotonMapper(mi.SamplingIntegrator):
          only photons short enough: the irradiance cache then also holds, per cache point,
          E of the photons of at most m segments for each limit m a final-gather lookup
          asks for (``cache_limits``: up to ``max_depth`` - 2, one accumulator each in its
-         precomputation), and the camera pass walks a kernel per bounce. Where no stored
+         precomputation), and each shaded vertex carries its own limit (the camera
+         pass's symbolic loops mix walk depths in one shading batch). Where no stored
          photon is that long (at most ``max_depth`` - 2 ``max_specular_depth`` - 2
          segments: 46 at 64, which the project's scenes set), the limit leaves no path
          out and the render is the unlimited one (:attr:`stats` ``left_out``). (Default: -1)
@@ -479,20 +480,34 @@ class PhotonMapper(mi.SamplingIntegrator):
         return L, pos
 
     def camera_stages(self, scene, maps, ray, beta, rng, seed, index):
-        """The camera pass in scenes without null components or media and with an unlimited
-        max_depth (:meth:`chain_loops`): the walk through delta chains as symbolic loops,
-        stage by stage (tracing/chains.py ``delta_chain_stages``), the shading of a stage's
-        non-delta vertices in one batch (:meth:`shade`). Returns L per camera lane."""
+        """The camera pass in scenes without null components or media (:meth:`chain_loops`):
+        the walk through delta chains as symbolic loops, stage by stage (tracing/chains.py
+        ``delta_chain_stages``), the shading of a stage's non-delta vertices in one batch
+        (:meth:`shade`; under max_depth each vertex with its own photon-depth limit, as its
+        walk depths differ). Returns L per camera lane."""
         n = max(dr.width(ray.o), dr.width(ray.d))
         L = accumulator(mi.Spectrum, n)
         w_e = dr.opaque(mi.Float, 1.0 / self.emission_samples)
+        # Walk depth W = max_depth - 1 reaches vertices with no segment left for their light.
+        drop = self._limited and self.camera_walk_depth() >= self.max_depth - 1
 
         def emitted(e, lanes):
             add_at(L, e * w_e, lanes)
 
-        def shade(stage, si, beta, lanes):
-            # f_r,D part: direct light, caustics, final gathering.
-            Lv = self.shade(scene, maps, si, seed_hash(seed, index, 0x3C00 + stage))
+        def shade(stage, si, beta, lanes, depth):
+            # f_r,D part: direct light, caustics, final gathering; walk depth d reaches its
+            # vertex with d + 1 segments from the camera.
+            left = None
+            if self._limited:
+                left = dr.opaque(mi.UInt32, self.max_depth) - (depth + 1)
+                if drop:
+                    idx, keep_w = compact(left >= 1)
+                    if dr.width(idx) == 0:
+                        return
+                    g = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
+                    si, beta, lanes, left = g(si), g(beta) * keep_w, g(lanes), g(left)
+                dr.eval(left)
+            Lv = self.shade(scene, maps, si, seed_hash(seed, index, 0x3C00 + stage), left)
             add_at(L, beta * Lv, lanes)
 
         delta_chain_stages(scene, ray, beta, dr.arange(mi.UInt32, n), rng,
@@ -502,11 +517,8 @@ class PhotonMapper(mi.SamplingIntegrator):
 
     def chain_loops(self) -> bool:
         """Whether delta chains (the camera pass, the final-gather rays') walk as symbolic
-        loops (``delta_chain_stages``): in scenes without media or null components and where
-        max_depth limits no estimate (:meth:`build_maps`; a limit's photon depths are per
-        walk depth)."""
-        return self._chain_loops and not self._media and not self._lobes.null and \
-            not self._limited
+        loops (``delta_chain_stages``): in scenes without media or null components."""
+        return self._chain_loops and not self._media and not self._lobes.null
 
     def walk_delta_chain(self, scene, ray, beta, lanes, rng, on_hit, on_smooth, si=None,
                          max_depth=None, medium=None, on_volume=None, maps=None,
@@ -626,7 +638,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         # Materialise the inputs: otherwise each call site fuses its own ray tracing into
         # the query kernels and compiles a new kernel (seconds each for BSDF-rich scenes).
         dr.eval(si, active)
-        if photon_depth is not None and photon_depth < 1:
+        if isinstance(photon_depth, int) and photon_depth < 1:
             return mi.Spectrum(0.0)
         L, _ = knn_radiance(pm, maps[which + "_map_grid"], si, si.bsdf(), k,
                             r_max, self.min_photons, self.kernel, active,
@@ -637,10 +649,18 @@ class PhotonMapper(mi.SamplingIntegrator):
         return L
 
     def gather_estimate(self, maps, si, flags, active, photon_depth=None):
-        """Outgoing radiance (non-delta lobes) at final-gather hits from the global map."""
+        """Outgoing radiance (non-delta lobes) at final-gather hits from the global map
+        (``photon_depth``: of the photons of at most that many segments; an int, or
+        ``mi.UInt32`` per lane)."""
         cache = maps.get("irradiance_cache")
         limit = None
-        if cache is not None and photon_depth is not None:
+        per_lane = photon_depth is not None and not isinstance(photon_depth, int)
+        if per_lane:
+            # The cache's E of each lane's limit where it holds it (cached_radiance: the
+            # others are not found and take the direct estimate); below 1 no photon counts.
+            active = active & (photon_depth >= 1)
+            limit = photon_depth
+        elif cache is not None and photon_depth is not None:
             # Under max_depth, the cache's E of that limit (cache_limits: every limit a
             # lookup asks for; at max_depth - 1, the photons' own, E of all photons; below 1
             # no photon counts: the direct estimate's zero).
@@ -665,7 +685,8 @@ class PhotonMapper(mi.SamplingIntegrator):
         if dr.width(idx):
             si_d = dr.gather(mi.SurfaceInteraction3f, si, idx)
             L_d = self.estimate(maps, "global", si_d, True, gather=True,
-                                photon_depth=photon_depth)
+                                photon_depth=dr.gather(mi.UInt32, photon_depth, idx)
+                                if per_lane else photon_depth)
             add_at(L, L_d * keep_w, idx)
             dr.eval(L)
         return L
@@ -673,8 +694,9 @@ class PhotonMapper(mi.SamplingIntegrator):
     def shade(self, scene, maps, si, seed, left=None, medium=None):
         """f_r,D · L_i at camera vertices ``si`` (a compact batch).
 
-        ``left``: segments a light path may have from these vertices (None: unlimited).
-        ``medium``: scenes with media, the medium on the side the camera ray arrived from.
+        ``left``: segments a light path may have from these vertices (None: unlimited; an
+        int, or ``mi.UInt32`` per vertex, each >= 1). ``medium``: scenes with media, the
+        medium on the side the camera ray arrived from.
         """
         n = dr.width(si.p)
         if not self.final_gather:
@@ -690,9 +712,10 @@ class PhotonMapper(mi.SamplingIntegrator):
             c = dr.arange(mi.UInt32, 0, min(n, step)) if c0 == 0 else arange(c0, min(n, c0 + step))
             si_c = dr.gather(mi.SurfaceInteraction3f, si, c)
             m_c = dr.gather(mi.MediumPtr, medium, c) if self._media else None
+            left_c = dr.gather(mi.UInt32, left, c) if isinstance(left, mi.UInt32) else left
             L = self.direct(scene, si_c, seed_hash(seed, c0, 1), m_c)
-            L += self.estimate(maps, "caustic", si_c, photon_depth=left)
-            L += self.final_gathering(scene, maps, si_c, seed_hash(seed, c0, 2), left, m_c)
+            L += self.estimate(maps, "caustic", si_c, photon_depth=left_c)
+            L += self.final_gathering(scene, maps, si_c, seed_hash(seed, c0, 2), left_c, m_c)
             dr.scatter(out, L, c)
             dr.eval(out)  # a scatter target must not stay dirty into the next chunk's loops
         return out
@@ -755,18 +778,26 @@ class PhotonMapper(mi.SamplingIntegrator):
         mis = mis_power(Ng, bs.pdf, Nd, pdf_e)
         L += dr.select(ok, w * si_y.emitter(scene).eval(si_y, ok) * mis, 0.0)
         # The gather ray is one segment: the light path at its hit may have left - 1.
-        L += w * self.gather(scene, maps, si_y, ray, ok & si_y.is_valid(), rng,
-                             None if left is None else left - 1, medium_y)
+        if isinstance(left, mi.UInt32):
+            left = dr.gather(mi.UInt32, left, owner)
+            left = dr.select(left > 0, left - 1, 0)
+        elif left is not None:
+            left = left - 1
+        L += w * self.gather(scene, maps, si_y, ray, ok & si_y.is_valid(), rng, left, medium_y)
         return average(L, owner, n, Ng)
 
     def gather(self, scene, maps, si, ray, active, rng, left=None, medium=None):
         """Outgoing radiance at final-gather hits ``si``: global map, through delta chains.
 
-        ``left``: segments a light path may have from the hits (None: unlimited).
-        ``medium``: scenes with media, the medium on the gather ray's side of the hits.
+        ``left``: segments a light path may have from the hits (None: unlimited; an int, or
+        ``mi.UInt32`` per hit: :meth:`chain_loops` only). ``medium``: scenes with media, the
+        medium on the gather ray's side of the hits.
         """
         n = dr.width(si.p)
-        if left is not None and left < 1:
+        per_lane = isinstance(left, mi.UInt32)
+        if per_lane:
+            active = active & (left >= 1)
+        elif left is not None and left < 1:
             return dr.zeros(mi.Spectrum, n)
         bsdf = si.bsdf(ray)
         flags = bsdf.flags()
@@ -774,7 +805,7 @@ class PhotonMapper(mi.SamplingIntegrator):
         null = maps["lobes"].null
         smooth, delta = delta_flags(flags, active, null, self._media)
         out = self.gather_estimate(maps, si, flags, smooth, photon_depth=left)
-        chain = self.max_specular_depth - 1 if left is None else \
+        chain = self.max_specular_depth - 1 if left is None or per_lane else \
             min(self.max_specular_depth - 1, left - 1)
         if chain < 0 or not dr.any(delta):
             return out
@@ -796,14 +827,25 @@ class PhotonMapper(mi.SamplingIntegrator):
 
         g = lambda x: dr.gather(type(x), x, idx)
         if self.chain_loops():
-            def smooth_vertex(stage, si_d, beta, lanes):
-                add_at(out, beta * self.gather_estimate(maps, si_d, si_d.bsdf().flags(), True),
-                       lanes)
+            # Under max_depth, a chain walks at most left - 1 deep (per hit), and its vertex
+            # at walk depth d, d + 1 segments past the hit, counts photons of left - (d + 1).
+            def smooth_vertex(stage, si_d, beta, lanes, depth):
+                limit = None
+                if left is not None:
+                    limit = (dr.gather(mi.UInt32, left, lanes) if per_lane else
+                             dr.opaque(mi.UInt32, left)) - (depth + 1)
+                add_at(out, beta * self.gather_estimate(maps, si_d, si_d.bsdf().flags(), True,
+                                                        limit), lanes)
 
+            lane_walk = None
+            if per_lane:
+                lane_walk = dr.minimum(g(left), chain + 1) - 1   # (left >= 1 where alive)
             delta_chain_stages(scene, g(next_ray), w, idx, rng.take(idx), chain, False,
                                (lambda e, lanes: add_at(out, e, lanes)) if count_emission
-                               else None, smooth_vertex)
+                               else None, smooth_vertex, lane_walk)
         else:
+            if per_lane:
+                raise ValueError("PhotonMapper.gather(): per-lane `left` needs chain_loops()")
             # Chain vertex d (walk depth) lies d + 1 segments past the gather hit.
             def emitted(depth, si_d, beta, lanes, active):
                 if count_emission:

@@ -159,12 +159,12 @@ def walk_delta_chain(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, max_depth
         dr.eval(ray, beta, lanes, rng.pcg.state, rng.pcg.inc)
 
 
-def delta_chain_loop(scene: mi.Scene, ray: mi.Ray3f, beta, pcg, depth, max_depth: int,
+def delta_chain_loop(scene: mi.Scene, ray: mi.Ray3f, beta, pcg, depth, max_depth,
                      hide_emitters: bool, stop_at_smooth: bool):
     """:func:`walk_delta_chain`'s walk as ONE symbolic loop, like Mitsuba's ``path``, in
     scenes without null components or media (there the walk calls no medium code, and its
     intersections need no host round trips). Each lane starts at walk depth ``depth`` (int
-    or per lane) and goes on to ``max_depth``, adding the emission of every vertex it
+    or per lane) and goes on to ``max_depth`` (int or ``mi.UInt32`` per lane), adding the emission of every vertex it
     reaches times β (walk depth 0 left out if ``hide_emitters``) and following delta lobes.
     ``stop_at_smooth``: a lane stops at the first vertex with a non-delta lobe (to be
     shaded: ``found``), keeping the ray that reached it, so one ``ray_intersect`` of that ray
@@ -178,7 +178,7 @@ def delta_chain_loop(scene: mi.Scene, ray: mi.Ray3f, beta, pcg, depth, max_depth
     """
     n = max(dr.width(ray.o), dr.width(ray.d), dr.width(beta))
     ctx = delta_context()
-    walk_max = dr.opaque(mi.UInt32, max_depth)
+    walk_max = dr.opaque(mi.UInt32, max_depth) if isinstance(max_depth, int) else max_depth
     hide = dr.opaque(mi.Bool, hide_emitters)
     if isinstance(depth, int):
         depth = dr.opaque(mi.UInt32, depth, n)
@@ -219,11 +219,12 @@ def delta_chain_emission(scene: mi.Scene, ray: mi.Ray3f, beta, rng, max_depth: i
 
 
 def delta_chain_stages(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, walk: int,
-                       hide_emitters: bool, on_emitted, on_smooth) -> None:
+                       hide_emitters: bool, on_emitted, on_smooth, lane_walk=None) -> None:
     """:func:`walk_delta_chain` with an ``on_smooth``, in scenes without null components or
-    media and for walk depths 0 … ``walk``, as stages of :func:`delta_chain_loop`: a stage
-    walks every lane to its first vertex with a non-delta lobe, ``on_smooth(stage, si, beta,
-    lanes)`` shades all those vertices in one batch, and where such a vertex has a delta lobe
+    media and for walk depths 0 … ``walk`` (``lane_walk``: per lane 0 … that ``mi.UInt32``,
+    at most ``walk``), as stages of :func:`delta_chain_loop`: a stage walks every lane to its
+    first vertex with a non-delta lobe, ``on_smooth(stage, si, beta, lanes, depth)`` shades
+    all those vertices (``depth``: each one's walk depth, ``mi.UInt32``) in one batch, and where such a vertex has a delta lobe
     too (Jensen's split: smooth ``plastic``) its lanes sample the lobe and walk on in the
     next stage. ``on_emitted(emitted, lanes)`` (None: not wanted) gets each stage's emission
     seen on the way, β-weighted (walk depth 0 left out if ``hide_emitters``). A scene without
@@ -233,23 +234,26 @@ def delta_chain_stages(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, walk: i
     its order, so the same sums up to float rounding (tests/test_chains.py)."""
     ctx = delta_context()
     depth = 0
-    walk_op = dr.opaque(mi.UInt32, walk)
+    walk_op = dr.opaque(mi.UInt32, walk) if lane_walk is None else mi.UInt32(lane_walk)
     for stage in range(walk + 1):
         emitted, found, ray, beta, depth = delta_chain_loop(
-            scene, ray, beta, rng.pcg, depth, walk, hide_emitters, True)
+            scene, ray, beta, rng.pcg, depth, walk if lane_walk is None else walk_op,
+            hide_emitters, True)
         if on_emitted is not None:
             on_emitted(emitted, lanes)
         # (and on_emitted's scatter; inc too: a gather of the last compaction, stored here in
         # the loop's kernel rather than by a kernel of its own at the next one)
-        dr.eval(found, ray, beta, depth, rng.pcg.state, rng.pcg.inc)
+        dr.eval(found, ray, beta, depth, rng.pcg.state, rng.pcg.inc, walk_op)
         idx, keep_w = compact(found)
         if dr.width(idx) == 0:
             return
         g = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
         ray, beta, lanes, depth, rng = g(ray), g(beta) * keep_w, g(lanes), g(depth), rng.take(idx)
+        if lane_walk is not None:
+            walk_op = g(walk_op)
         si = scene.ray_intersect(ray)   # the vertex the loop stopped at (the same ray)
         dr.eval(si, beta)
-        on_smooth(stage, si, beta, lanes)
+        on_smooth(stage, si, beta, lanes, depth)
         # f_r,S part at vertices that have a delta lobe too: the walk goes on through it.
         bsdf = si.bsdf(ray)
         _, delta = delta_flags(bsdf.flags(), si.is_valid(), False, None)
@@ -258,10 +262,12 @@ def delta_chain_stages(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, walk: i
         beta = beta * w
         alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
         ray = spawn_ray(si, si.to_world(bs.wo))
-        dr.eval(alive, beta, ray, rng.pcg.state, rng.pcg.inc)   # (and on_smooth's scatter)
+        dr.eval(alive, beta, ray, rng.pcg.state, rng.pcg.inc, walk_op)   # (and on_smooth's scatter)
         idx, keep_w = compact(alive)
         if dr.width(idx) == 0:
             return
         g = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
         ray, beta, lanes, depth, rng = (g(ray), g(beta) * keep_w, g(lanes), g(depth) + 1,
                                         rng.take(idx))
+        if lane_walk is not None:
+            walk_op = g(walk_op)
