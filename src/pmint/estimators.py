@@ -385,7 +385,7 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int, limit
     ``[E, E_m1, E_m2, ...]``, E_m from the photons of at most m segments (the same photons
     and weights otherwise, in the same pass): what an estimate under max_depth counts
     (photon_term's ``depth_limit``). Without, E alone."""
-    from .search.grid import HashGrid
+    from .search.grid import SCAN_HEAVY, HashGrid
 
     level = dense_levels(p, r, k, stride)
     limits = tuple(int(m) for m in limits)
@@ -420,12 +420,12 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int, limit
             depth = unpack_depth(nd) if limits else None
             return [flux] + [dr.select(depth <= m, flux, 0.0) for m in lim_op]
 
-        # scan=2: a photon's decoding costs more than looking at it (the sums bit for bit
-        # the same; the precompute 1.07-1.08x faster, 1.16-1.19x with 8 limits, Cornell box
-        # and pool, AMD EPYC 2026-12-24; scan=3 0.91-0.95x of 2).
+        # SCAN_HEAVY: a photon's decoding costs more than looking at it (the sums bit for
+        # bit the same; the precompute 1.07-1.08x faster, 1.16-1.19x with 8 limits, Cornell
+        # box and pool, AMD EPYC 2026-12-24; scan=3 0.91-0.95x of 2).
         acc, _ = grid_l.range_query(q, r, irradiance,
                                     [mi.Spectrum(0.0) for _ in range(len(limits) + 1)],
-                                    scan=2)
+                                    scan=SCAN_HEAVY)
         norm = dr.opaque(mi.Float, scale) / (dr.pi * dr.square(dr.opaque(mi.Float, r)))
         return [mi.Spectrum(a * norm) for a in acc]
 

@@ -91,9 +91,10 @@ _UNROLL_FN = 2
 _UNROLL_KNN = 4
 #: ``range_query``'s ``scan`` for callbacks that decode a stored photon or light vertex and
 #: evaluate its BSDF term, where most points looked at lie outside the radius: SPPM's gather
-#: (1.2-1.3x faster) and VCM's merging (1-6 % of an iteration). Measured no faster: the
-#: photonmapper's k-NN estimates (r_k holds the k photons), its irradiance precomputation
-#: and cache lookups (cheap callbacks), merging and gathering at medium vertices.
+#: (1.2-1.3x faster), VCM's merging (1-6 % of an iteration) and the photonmapper's irradiance
+#: precomputation (1.07-1.19x, 2026-12-24; an earlier measurement had seen no gain). Measured
+#: no faster: the photonmapper's k-NN estimates (r_k holds the k photons; again on
+#: 2026-12-24), its cache lookups (cheap callbacks), merging and gathering at medium vertices.
 SCAN_HEAVY = 2
 
 #: Sub-brackets counted per k-NN pass (one register counter each).
