@@ -9,10 +9,11 @@ estimate per gather hit (what ``gather_lookup=radius`` still does, so it stands 
 old code here). Since 2026-12-24 too, the camera pass and the final-gather chains walk as
 symbolic loops under a limit as well (each shaded vertex with its own photon-depth limit);
 ``walk`` is the wavefront walk they took before (one shading batch per walk depth, a
-kernel per bounce), the integrator's ``_chain_loops`` switched off. Each configuration renders once untimed (kernel compilation), then
-``--repeats`` times taking turns; the medians of the per-turn ratios are printed, then
-where one more render of each photonmapper configuration spends its kernel time (Dr.Jit's
-kernel history: launches, total, the ``--kernels`` largest).
+kernel per bounce), the integrator's ``_chain_loops`` switched off. Each configuration
+renders once untimed (kernel compilation), then ``--repeats`` times taking turns; the
+medians of the per-turn ratios are printed, then where one more render of each
+photonmapper configuration spends its kernel time (Dr.Jit's kernel history: launches,
+total, the ``--kernels`` largest).
 
     .venv/bin/python bench/bench_max_depth.py [--scenes cornell-box,pool] [--res 256]
                                               [--spp 4] [--max-depth 10] [--repeats 4]

@@ -164,8 +164,9 @@ def delta_chain_loop(scene: mi.Scene, ray: mi.Ray3f, beta, pcg, depth, max_depth
     """:func:`walk_delta_chain`'s walk as ONE symbolic loop, like Mitsuba's ``path``, in
     scenes without null components or media (there the walk calls no medium code, and its
     intersections need no host round trips). Each lane starts at walk depth ``depth`` (int
-    or per lane) and goes on to ``max_depth`` (int or ``mi.UInt32`` per lane), adding the emission of every vertex it
-    reaches times β (walk depth 0 left out if ``hide_emitters``) and following delta lobes.
+    or per lane) and goes on to ``max_depth`` (int or ``mi.UInt32`` per lane), adding the
+    emission of every vertex it reaches times β (walk depth 0 left out if
+    ``hide_emitters``) and following delta lobes.
     ``stop_at_smooth``: a lane stops at the first vertex with a non-delta lobe (to be
     shaded: ``found``), keeping the ray that reached it, so one ``ray_intersect`` of that ray
     gives the vertex again; else it follows the delta lobes of such vertices too (what the
@@ -224,12 +225,12 @@ def delta_chain_stages(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, walk: i
     media and for walk depths 0 … ``walk`` (``lane_walk``: per lane 0 … that ``mi.UInt32``,
     at most ``walk``), as stages of :func:`delta_chain_loop`: a stage walks every lane to its
     first vertex with a non-delta lobe, ``on_smooth(stage, si, beta, lanes, depth)`` shades
-    all those vertices (``depth``: each one's walk depth, ``mi.UInt32``) in one batch, and where such a vertex has a delta lobe
-    too (Jensen's split: smooth ``plastic``) its lanes sample the lobe and walk on in the
-    next stage. ``on_emitted(emitted, lanes)`` (None: not wanted) gets each stage's emission
-    seen on the way, β-weighted (walk depth 0 left out if ``hide_emitters``). A scene without
-    such vertices takes one stage: one loop kernel and one shading batch, instead of a
-    kernel, a compaction and a batch per bounce. ``rng`` (a
+    all those vertices (``depth``: each one's walk depth, ``mi.UInt32``) in one batch, and
+    where such a vertex has a delta lobe too (Jensen's split: smooth ``plastic``) its lanes
+    sample the lobe and walk on in the next stage. ``on_emitted(emitted, lanes)`` (None: not
+    wanted) gets each stage's emission seen on the way, β-weighted (walk depth 0 left out if
+    ``hide_emitters``). A scene without such vertices takes one stage: one loop kernel and
+    one shading batch, instead of a kernel, a compaction and a batch per bounce. ``rng`` (a
     :class:`pmint.integrators.common.RNG`): per lane the wavefront walk's random numbers in
     its order, so the same sums up to float rounding (tests/test_chains.py)."""
     ctx = delta_context()
@@ -262,7 +263,8 @@ def delta_chain_stages(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, walk: i
         beta = beta * w
         alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
         ray = spawn_ray(si, si.to_world(bs.wo))
-        dr.eval(alive, beta, ray, rng.pcg.state, rng.pcg.inc, walk_op)   # (and on_smooth's scatter)
+        # (and on_smooth's scatter)
+        dr.eval(alive, beta, ray, rng.pcg.state, rng.pcg.inc, walk_op)
         idx, keep_w = compact(alive)
         if dr.width(idx) == 0:
             return
