@@ -187,7 +187,8 @@ def test_stages_walk_depth_per_lane(name):
     """delta_chain_stages with a walk depth per lane (``lane_walk``: the photonmapper's
     final-gather chains under max_depth) gives each lane what the stages with that walk
     depth for every lane give it: the same random numbers, so the same emission and shaded
-    sums up to float rounding; the lanes of walk 0 see one vertex each."""
+    sums up to float rounding; and the walk depth matters (lanes of walk 3 sum otherwise at
+    walk 0)."""
     from pmint.tracing.chains import delta_chain_stages
     scene = load_scene(name, res=32) if name != "plastic-box" else _plastic_box()
     film = Film(scene.sensors()[0])

@@ -531,7 +531,7 @@ def test_cache_lookup_per_lane_limits():
     """cache_lookup with a photon-depth limit per query (the photonmapper's stages mix walk
     depths in one batch) gives each lane what the lookup of its limit alone gives, bit for
     bit; a limit at or above the deepest photon is E of all photons, and a lane whose limit
-    the cache lacks (0, or one between its limits and the deepest photon) finds nothing."""
+    the cache lacks (0) finds nothing (an int one raises)."""
     from pmint.estimators import cache_lookup
     scene = load_scene("cornell-box", res=8)
     pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000, "caustic_photons": 0,
