@@ -719,6 +719,29 @@ def test_camera_stages_match_the_wavefront_walk(name, max_depth):
     assert np.abs(zs).max() < 3.0, zs
 
 
+@pytest.mark.parametrize("name", ["cornell-box-spheres", "pool"])
+def test_stages_under_a_limit_equal_the_walk_without_final_gathering(name):
+    """Without final gathering the shading draws no random numbers (the global and caustic
+    maps' k-NN estimates at each vertex) and the delta chains draw the same ones in both
+    walks, so the stages' per-lane photon-depth limits must give, lane by lane, what the
+    wavefront walk's one limit per walk depth gives (max_depth 6: limits 5 down to 1 along
+    the glass and water chains; walk depth 5 reaches vertices with none left), up to the
+    order of float additions. An off-by-one camera limit fails it on 6-45 % of the values."""
+    from pmint.integrators.common import Film
+    scene = load_scene(name, res=16)
+    pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000,
+                       "caustic_photons": 20_000, "max_depth": 6, "final_gather": False})
+    maps = pm.build_maps(scene, 1)
+    assert pm._limited
+    film = Film(scene.sensors()[0])
+    out = {}
+    for loops in (True, False):
+        pm._chain_loops = loops
+        out[loops] = np.array(pm.camera_pass(scene, film, maps, 7, 0, 16)[0])
+    np.testing.assert_allclose(out[True], out[False], rtol=1e-5, atol=1e-7)
+    assert out[True].mean() > 0
+
+
 @pytest.mark.parametrize("loops", [True, False])
 def test_limit_reach_is_the_smallest_photon_depth_limit_the_shading_uses(monkeypatch, loops):
     """limit_reach (below which no stored photon may be for max_depth to limit nothing) is
