@@ -2,8 +2,8 @@
 
 Run:  python bench/bench_speed.py [--res 256] [--max-depth 10] [--repeats 7]
                                   [--scenes cornell-box,cornell-box-spheres,pool]
-                                  [--integrators vcm,bdpt,sppm] [--kernels 6] [--baseline REV]
-                                  [--variant llvm_ad_rgb]
+                                  [--integrators vcm,bdpt,ptracer,sppm] [--kernels 6]
+                                  [--baseline REV] [--variant llvm_ad_rgb]
 
 ``--baseline REV`` also times ``src/pmint/integrators/vcm.py`` as it was at git revision REV
 (registered as ``vcm@REV``, ``bdpt@REV``), in the same process and taking turns: a
@@ -17,7 +17,12 @@ turns (a change of the machine's load hits them alike); the median wall time of 
 render's set-up and development) are reported, and the medians of the per-turn ratios to
 path's render: of the iteration, of the whole render and of the render's CPU (process) time,
 the figure least sensitive to other processes on the machine. The targets of issue #12
-(vcm <= 3x path, bdpt <= 2.5x path) are for the iteration. ``--integrators ...,sppm``
+(vcm <= 3x path, bdpt <= 2.5x path) are for the iteration. ``ptracer`` in
+``--integrators`` (the default) times Mitsuba's ``ptracer`` at 1 sample per pixel too and
+prints vcm's and bdpt's iteration over path + ptracer, Mitsuba's own kernels for bdpt's two
+kinds of sub-path: a light path per pixel with a camera connection per vertex (bdpt's light
+pass without storing its vertices), an eye path per pixel with next event estimation (bdpt's
+eye pass without its connections). ``--integrators ...,sppm``
 times one sppm iteration of 250 K photon paths too, against issue #12's target for it:
 at most 2 x path's render plus the time of tracing the 250 K photon paths alone (timed in
 the same turns); its summary ratio is scaled so that 2 is the target, like the others.
@@ -114,7 +119,7 @@ def main():
     ap.add_argument("--max-depth", type=int, default=10)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--scenes", default="cornell-box,cornell-box-spheres,pool")
-    ap.add_argument("--integrators", default="vcm,bdpt")
+    ap.add_argument("--integrators", default="vcm,bdpt,ptracer")
     ap.add_argument("--kernels", type=int, default=6, help="largest kernels listed (0: none)")
     ap.add_argument("--baseline", default="", help="git revision of vcm.py to time as well")
     ap.add_argument("--variant", default="llvm_ad_rgb")
@@ -185,6 +190,17 @@ def main():
                       f"tracing) = {r_it / SPPM_TARGET:.2f}  (target <= 1)")
             if n != "path":
                 summary.append((name, n, r_it, r_w, r_c, target))
+            if n in ("vcm", "bdpt") and "ptracer" in names:
+                # Mitsuba's own kernels for bdpt's two passes: ptracer (a light path per
+                # pixel, a camera connection per vertex) plus path (an eye path per pixel,
+                # next event estimation per vertex), timed in the same turns.
+                # (Mitsuba's "iteration" is its whole render: the render ratio is the like
+                # for like one.)
+                r_mi = statistics.median(i / (p + q) for i, p, q in
+                                         zip(iters[n], iters["path"], iters["ptracer"]))
+                r_mw = statistics.median(i / (p + q) for i, p, q in
+                                         zip(times[n], times["path"], times["ptracer"]))
+                print(f"  {'':10s} over path + ptracer: iteration {r_mi:.2f}, render {r_mw:.2f}")
         if args.kernels:
             for n in names:
                 total, launches, rows, rest, other, compiled = breakdown(
