@@ -24,7 +24,7 @@ import numpy as np
 from .tracing.records import (decode_flux, encode_flux, flux_scale_for, oct_decode, oct_encode,
                               position_key, unpack_depth, unpack_normal)
 from .tracing.transport import diffuse_only, has_smooth_transmission
-from .util import no_single_lane, uint32_from_numpy
+from .util import concat, no_single_lane, uint32_from_numpy
 
 KERNELS = ("box", "cone", "epanechnikov")
 _KERNEL_AREA = {"box": 1.0, "cone": 1.0 / 3.0, "epanechnikov": 0.5}
@@ -512,13 +512,8 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     code, *codes = grid.permute([oct_encode(n_o, CACHE_NORMAL_BITS)] + codes)
     dr.eval(code, codes)
     grid.release_order()
-    level_codes = None
-    if limits:
-        # Levels: E_m per limit, then E (IrradianceCache.level_offset).
-        level_codes = dr.zeros(type(codes[0]), m * len(codes))
-        for i, c in enumerate(codes[1:] + codes[:1]):
-            dr.scatter(level_codes, c, dr.arange(mi.UInt32, m) + dr.opaque(mi.UInt32, i * m))
-        dr.eval(level_codes)
+    # Levels: E_m per limit, then E (IrradianceCache.level_offset).
+    level_codes = concat(codes[1:] + codes[:1]) if limits else None
     deepest = int(dr.max(photons.depth)[0])
     return IrradianceCache(grid.points, code, codes[0], scale, grid, radius, limits,
                            level_codes, deepest)
