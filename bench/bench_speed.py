@@ -196,11 +196,10 @@ def main():
                 # next event estimation per vertex), timed in the same turns.
                 # (Mitsuba's "iteration" is its whole render: the render ratio is the like
                 # for like one.)
-                r_mi = statistics.median(i / (p + q) for i, p, q in
-                                         zip(iters[n], iters["path"], iters["ptracer"]))
-                r_mw = statistics.median(i / (p + q) for i, p, q in
-                                         zip(times[n], times["path"], times["ptracer"]))
-                print(f"  {'':10s} over path + ptracer: iteration {r_mi:.2f}, render {r_mw:.2f}")
+                over = lambda x: statistics.median(  # noqa: E731
+                    i / (p + q) for i, p, q in zip(x[n], x["path"], x["ptracer"]))
+                print(f"  {'':10s} over path + ptracer: iteration {over(iters):.2f}, "
+                      f"render {over(times):.2f}")
         if args.kernels:
             for n in names:
                 total, launches, rows, rest, other, compiled = breakdown(
