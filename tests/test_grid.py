@@ -39,6 +39,14 @@ def _variant():
     yield
 
 
+@pytest.fixture(autouse=True, params=[True, False], ids=["packets", "arrays"])
+def layout(request, monkeypatch):
+    """Every test in both layouts of the sorted points (search/grid.py, "Layout"): 16-byte
+    packets or three float arrays, whichever PACKED_POINTS chooses on this machine."""
+    monkeypatch.setattr(grid_module, "PACKED_POINTS", request.param)
+    return request.param
+
+
 # ---------------------------------------------------------------------- helpers
 
 def point3f(a):
@@ -714,3 +722,101 @@ def test_knn_one_lane_needing_a_count_pass_runs_two():
     assert int(c[1]) == (d2[0] <= np.float32(r[1]) ** 2).sum() >= 3
     assert abs(float(r[1]) ** 2 - kth) <= 1e-6 * kth
     assert not [k for k in hist if k["type"] == dr.KernelType.JIT and k["size"] == 1]
+
+
+def test_layouts_answer_bit_for_bit(monkeypatch):
+    """Packets and float arrays (PACKED_POINTS) hold the same grid: points, order, offsets,
+    and every query's answer bit for bit (sums, counts, k-NN radii), indexed (with a mask)
+    and index-free."""
+    rng = np.random.default_rng(31)
+    P = clustered(rng, 4000)
+    Q = point3f(queries(rng, P, 0.08, n=400))
+    keep = mi.Bool(rng.random(len(P)) < 0.7)
+    W = mi.Float(rng.random(len(P)).astype(np.float32))
+
+    def answers(packed, index):
+        monkeypatch.setattr(grid_module, "PACKED_POINTS", packed)
+        g = HashGrid(point3f(P), 0.1, table_size=1024, active=keep if index else None,
+                     index=index)
+        assert g.packed == (packed and index)
+        w = W if index else g.permute(W)
+        fn = lambda j, d2, m: dr.gather(mi.Float, w, j, m) * d2
+        acc, cnt = g.range_query(Q, 0.05, fn, mi.Float(0.0), scan=2 if index else 0)
+        rk, nk = g.knn(Q, 9, 0.1)
+        out = [g.order, g.cell_offsets, g.points.x, g.points.y, g.points.z, acc, cnt, rk, nk,
+               g.count(Q, 0.03)]
+        return [np.array(x) for x in out]
+
+    for index in (True, False):
+        a, b = answers(True, index), answers(False, index)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+        assert a[6].sum() > 0
+
+
+def test_pack_puts_the_callers_word_beside_each_point(layout):
+    """HashGrid.pack (index-free grids): queries with word=True hand fn each point's word,
+    read with the point where the grid packs (PACKED_POINTS), None otherwise; the sums are
+    those of the unpacked grid and the points stay readable."""
+    rng = np.random.default_rng(32)
+    P = uniform(rng, 3000)
+    keep = mi.Bool(rng.random(len(P)) < 0.8)
+    Q = point3f(queries(rng, P, 0.1, n=300))
+    g = HashGrid(point3f(P), 0.1, active=keep, index=False)
+    ids = g.permute(dr.arange(mi.UInt32, len(P)) * 3 + 1)   # a word per point, sorted order
+    g.release_order()
+    before = [np.array(c) for c in (g.points.x, g.points.y, g.points.z)]
+    plain = g.range_query(Q, 0.06, lambda j, d2, m: mi.Float(dr.gather(mi.UInt32, ids, j, m)),
+                          mi.Float(0.0))
+    dr.eval(plain)
+    assert g.pack(ids) == layout == g.packed
+    after = [np.array(c) for c in (g.points.x, g.points.y, g.points.z)]
+    for x, y in zip(before, after):
+        np.testing.assert_array_equal(x, y)
+    seen = []
+
+    def fn(j, d2, m, x, w):
+        seen.append(w is not None)
+        stored = dr.gather(mi.UInt32, ids, j, m)
+        word = stored if w is None else w
+        return mi.Float(word), dr.select(m & (word != stored), 1.0, 0.0)
+
+    (acc, wrong), cnt = g.range_query(Q, 0.06, fn, (mi.Float(0.0), mi.Float(0.0)), word=True,
+                                      scan=2)
+    assert seen and all(seen) == layout
+    assert float(dr.sum(wrong)[0]) == 0.0
+    np.testing.assert_array_equal(np.array(acc), np.array(plain[0]))
+    np.testing.assert_array_equal(np.array(cnt), np.array(plain[1]))
+    assert np.array(cnt).sum() > 0
+
+
+def test_pack_refuses_indexed_grids_and_bad_words():
+    rng = np.random.default_rng(33)
+    P = point3f(uniform(rng, 100))
+    with pytest.raises(ValueError, match="index-free"):
+        HashGrid(P, 0.2).pack(dr.zeros(mi.UInt32, 100))
+    g = HashGrid(P, 0.2, index=False)
+    if grid_module.PACKED_POINTS:
+        with pytest.raises(ValueError, match="word"):
+            g.pack(dr.zeros(mi.UInt32, 99))
+        with pytest.raises(ValueError, match="word"):
+            g.pack(mi.Point3f(0.0))
+
+
+def test_interleave_two_and_four_words():
+    a = dr.arange(mi.UInt32, 50) * 7
+    b = mi.Float(np.linspace(0, 1, 50, dtype=np.float32))
+    perm = mi.UInt32(np.random.default_rng(34).permutation(50).astype(np.uint32))
+    pairs = grid_module.interleave([a, b], width=2)
+    assert dr.width(pairs) == 100
+    q = dr.gather(mi.Vector2f, pairs, perm)
+    np.testing.assert_array_equal(np.array(dr.reinterpret_array(mi.UInt32, q.x)),
+                                  np.array(a)[np.array(perm)])
+    np.testing.assert_array_equal(np.array(q.y), np.array(b)[np.array(perm)])
+    out = grid_module.gather_interleaved(grid_module.interleave([a, b]), perm,
+                                         [mi.UInt32, mi.Float])
+    np.testing.assert_array_equal(np.array(out[0]), np.array(a)[np.array(perm)])
+    with pytest.raises(ValueError):
+        grid_module.interleave([a, b, a], width=2)
+    with pytest.raises(ValueError):
+        grid_module.interleave([a], width=3)

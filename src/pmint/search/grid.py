@@ -21,6 +21,18 @@ Build (sort by slot, count per slot, exclusive prefix sum)
     keeps the sorted points (12 bytes) and the order (original index per sorted position,
     4 bytes; handed to the caller in the index-free mode) plus 4 bytes per slot.
 
+Layout of the sorted points (``PACKED_POINTS``)
+    Where ``PACKED_POINTS`` holds (machines without AVX-512), an indexed grid stores each
+    sorted point as one 16-byte packet (x, y, z, original index) and a query reads it with one
+    packet gather, the index with it; otherwise as three float arrays and the order, a query
+    reading three 4-byte gathers. Same 16 bytes per point, same results bit for bit. An
+    index-free grid keeps the three arrays (its caller shares them as its positions) until
+    :meth:`HashGrid.pack` puts one word of the caller's per point beside them (SPPM's photon
+    directions). On an AMD EPYC with AVX2 (2026-12-24, ``bench/bench_grid.py --baseline``,
+    one process) the packets made k-NN 1.66x faster (k = 50, 1 M points: 0.37 -> 0.62 M
+    queries/s) and SPPM's gather kernel 1.5x (pool, 250 K paths); on an Intel Xeon with
+    AVX-512, whose gathers are fast, the arrays had measured 1.3-1.4x faster (2026-12-15).
+
     The slot of a cell is its Morton code inside blocks of ``2^b`` cells per axis, plus
     Teschner et al.'s (2003) hash of the block coordinates (SmallVCM's hash). Neighbouring
     cells thus land in nearby slots and their points in nearby memory. Queries are bound by
@@ -73,8 +85,8 @@ import mitsuba as mi
 
 from ..util import no_single_lane
 
-__all__ = ["HashGrid", "KNN_BINS", "KNN_LIST", "KNN_MAX_PASSES", "PACKET_POINTS", "SCAN_HEAVY",
-           "gather_interleaved", "interleave"]
+__all__ = ["HashGrid", "KNN_BINS", "KNN_LIST", "KNN_MAX_PASSES", "PACKED_POINTS",
+           "PACKET_POINTS", "SCAN_HEAVY", "gather_interleaved", "interleave"]
 
 # Teschner et al., "Optimized Spatial Hashing for Collision Detection of Deformable Objects"
 # (2003); the primes of SmallVCM's HashGrid::GetCellIndex.
@@ -96,6 +108,25 @@ _UNROLL_KNN = 4
 #: no faster: the photonmapper's k-NN estimates (r_k holds the k photons; again on
 #: 2026-12-24), its cache lookups (cheap callbacks), merging and gathering at medium vertices.
 SCAN_HEAVY = 2
+
+
+def _has_avx512() -> bool:
+    """Whether this x86 CPU has AVX-512 (Dr.Jit's LLVM backend then runs 16 lanes wide with
+    fast hardware gathers); False elsewhere and where /proc/cpuinfo cannot be read."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return "avx512f" in line.split()
+    except OSError:
+        pass
+    return False
+
+
+#: Sorted points as 16-byte packets (x, y, z, w), read by one packet gather per point
+#: (module docstring, "Layout"): on machines without AVX-512. Read when a grid is built, so a
+#: test or a measurement may set it; results are the same either way.
+PACKED_POINTS = not _has_avx512()
 
 #: Sub-brackets counted per k-NN pass (one register counter each).
 KNN_BINS = 16
@@ -174,19 +205,22 @@ def _is_word_array(x) -> bool:
         dr.VarType.Float32, dr.VarType.UInt32, dr.VarType.Int32)
 
 
-def interleave(arrays) -> mi.Float:
-    """Up to four 32-bit arrays of one width (``mi.Float``, ``mi.UInt32``, ``mi.Int32``) as
-    one 16-byte packet per index, in their order (one kernel of sequential writes), to be
-    read in another order by :func:`gather_interleaved`."""
+def interleave(arrays, width: int = 4) -> mi.Float:
+    """Up to ``width`` (4, or 2) 32-bit arrays of one width (``mi.Float``, ``mi.UInt32``,
+    ``mi.Int32``) as one packet of ``width`` words per index (16 or 8 bytes), in their order
+    (one kernel of sequential writes), to be read in another order by
+    :func:`gather_interleaved` (``width`` 4) or a ``dr.gather`` of ``mi.Vector2f``."""
     arrays = list(arrays)
-    if not 1 <= len(arrays) <= 4 or not all(_is_word_array(x) for x in arrays):
-        raise ValueError("interleave(): one to four mi.Float/UInt32/Int32 arrays, got "
-                         f"{[type(x).__name__ for x in arrays]}")
+    if width not in (2, 4) or not 1 <= len(arrays) <= width or \
+            not all(_is_word_array(x) for x in arrays):
+        raise ValueError(f"interleave(): one to {width} mi.Float/UInt32/Int32 arrays "
+                         f"(width 2 or 4), got {[type(x).__name__ for x in arrays]}")
     n = dr.width(arrays[0])
     words = [x if type(x) is mi.Float else dr.reinterpret_array(mi.Float, x) for x in arrays]
-    words += [mi.Float(0.0)] * (4 - len(words))
-    flat = dr.empty(mi.Float, 4 * n)
-    dr.scatter(flat, mi.Vector4f(*words), dr.arange(mi.UInt32, n))
+    words += [mi.Float(0.0)] * (width - len(words))
+    flat = dr.empty(mi.Float, width * n)
+    dr.scatter(flat, (mi.Vector4f if width == 4 else mi.Vector2f)(*words),
+               dr.arange(mi.UInt32, n))
     dr.eval(flat)
     return flat
 
@@ -290,7 +324,8 @@ class HashGrid:
         order (mi.UInt32): ``n_points`` lanes, original point indices sorted by slot
             (increasing within a slot); with ``index=False`` until :meth:`release_order`.
         points (mi.Point3f): the stored points in sorted order (with ``index=False`` the
-            grid's only per-point array; callers may share it as their positions).
+            grid's only per-point array; callers may share it as their positions). Packed
+            grids (module docstring, "Layout") read it out of their packets on each access.
         cell_offsets (mi.UInt32): ``table_size + 1`` lanes; slot ``h`` owns sorted positions
             ``[cell_offsets[h], cell_offsets[h + 1])``. ``cell_start`` / ``cell_end`` are the
             same as two ``table_size``-lane views.
@@ -306,7 +341,10 @@ class HashGrid:
         offsets (4 bytes per slot) only, without the order (4 bytes per point): photon maps
         keep their positions in it."""
         self._indexed = bool(index)
-        self.points = None
+        self._points = None     # mi.Point3f, or None where the points are packed
+        self._packed = None     # mi.Float, 4 words per sorted point: x, y, z, w
+        self._word = False      # w is a word of the caller's (pack), not the original index
+        self._order = None
         try:
             cs = float(cell_size)
         except (TypeError, ValueError):
@@ -346,8 +384,8 @@ class HashGrid:
         if n == 0:
             self.origin = dr.opaque(mi.Point3f, 0.0)
             self._dims = dr.opaque(mi.Vector3i, 0)
-            self.order = dr.zeros(mi.UInt32, 0)
-            self.points = mi.Point3f()
+            self._order = dr.zeros(mi.UInt32, 0)
+            self._points = mi.Point3f()
             self.cell_offsets = dr.opaque(mi.UInt32, 0, T + 1)
             return
 
@@ -382,27 +420,33 @@ class HashGrid:
         # ---------------------- Sort points by slot ----------------------
         perm = _argsort_below(slot, T)  # stable: equal slots keep increasing original index
         del slot
-        # The sorted points (12 bytes, three float arrays) and the order (4 bytes; with
-        # index=False it goes to the caller, see release_order). Queries read the points
-        # only, and the order only for points inside the radius: this measured 1.3-1.4x
-        # faster than one 16-byte (position, index) record per point read by a packet
-        # gather, for 4 bytes per point less.
-        if n <= PACKET_POINTS:
+        # The sorted points and the order (with index=False it goes to the caller, see
+        # release_order): 16-byte packets or three float arrays and the order (module
+        # docstring, "Layout"); index-free grids keep the arrays (callers share them).
+        if self._indexed and PACKED_POINTS:
+            # One 16-byte packet (x, y, z, original index) per sorted point, gathered and
+            # written in one kernel.
+            x = dr.gather(mi.Point3f, pos, perm)
+            self._packed = interleave([x.x, x.y, x.z,
+                                       perm if n == n_in else dr.gather(mi.UInt32, idx, perm)])
+            del perm, pos, idx, x
+        elif n <= PACKET_POINTS:
             # Through packets (16 bytes per point while it runs; the compressed copy of the
             # positions is freed first).
             cols = [pos.x, pos.y, pos.z] + ([] if n == n_in else [idx])
             flat = interleave(cols)
             pos = idx = cols = None
             out = gather_interleaved(flat, perm, [mi.Float] * 3 + ([] if n == n_in else [mi.UInt32]))
-            self.points = mi.Point3f(*out[:3])
+            self._points = mi.Point3f(*out[:3])
             order = out[3] if n < n_in else None
             del flat, out
         else:
-            self.points = dr.gather(mi.Point3f, pos, perm)
+            self._points = dr.gather(mi.Point3f, pos, perm)
             order = None if n == n_in else dr.gather(mi.UInt32, idx, perm)
-        self.order = perm if n == n_in else order
-        del perm, pos, order
-        dr.eval(self.points, self.order)
+        if self._packed is None:
+            self._order = perm if n == n_in else order
+            del perm, pos, order
+            dr.eval(self._points, self._order)
 
         # ---------------------- Count per slot, exclusive prefix sum ----------------------
         # Slots recomputed from the sorted points: coherent atomics; integer sums are exact.
@@ -410,7 +454,7 @@ class HashGrid:
         # default gives each thread its own copy of a table below some size, which put the
         # table's size in the kernel as a literal (a new kernel per table size) and measured
         # 2.2x slower at 2^19 slots (3.2 against 1.4 ms, 250 K sorted points; alike at 2^23).
-        sorted_slot = self._hash(self._cell_of(self.points))
+        sorted_slot = self._hash(self._cell_of(self._sorted_points()))
         counts = dr.zeros(mi.UInt32, T + 1)
         dr.scatter_add(counts, mi.UInt32(1), sorted_slot, mode=dr.ReduceMode.Local)
         self.cell_offsets = dr.prefix_sum(counts)
@@ -429,11 +473,65 @@ class HashGrid:
         return dr.gather(mi.UInt32, self.cell_offsets,
                          dr.arange(mi.UInt32, self.table_size) + 1)
 
+    def _packed_view(self) -> mi.Vector4f:
+        """The packets as a Vector4f of ``n_points`` lanes (lazy: no copy until read)."""
+        return dr.gather(mi.Vector4f, self._packed, dr.arange(mi.UInt32, self.n_points))
+
+    def _sorted_points(self) -> mi.Point3f:
+        """The sorted points, lazily read out of the packets of a packed grid."""
+        if self._points is not None:
+            return self._points
+        q = self._packed_view()
+        return mi.Point3f(q.x, q.y, q.z)
+
+    @property
+    def points(self) -> mi.Point3f:
+        """The stored points in sorted order (a packed grid reads them out of its packets
+        on each access: a 12-byte-per-point copy)."""
+        x = self._sorted_points()
+        dr.eval(x)
+        return x
+
+    @property
+    def order(self):
+        """Original point index per sorted position (``mi.UInt32``); None once released."""
+        if self._packed is not None and self._indexed:
+            o = dr.reinterpret_array(mi.UInt32, self._packed_view().w)
+            dr.eval(o)
+            return o
+        return self._order
+
+    @property
+    def packed(self) -> bool:
+        """Whether queries read the points as 16-byte packets (module docstring, "Layout")."""
+        return self._packed is not None
+
     def release_order(self) -> None:
         """Drop ``order`` (``index=False`` grids, once the caller has permuted its data)."""
         if self._indexed:
             raise ValueError("HashGrid.release_order(): an indexed grid needs its order")
-        self.order = None
+        self._order = None
+
+    def pack(self, word) -> bool:
+        """Put one 32-bit word per point (``mi.UInt32``, ``mi.Int32`` or ``mi.Float``, in the
+        grid's sorted order) beside each point: 16-byte packets (x, y, z, word) that a query
+        reads with one packet gather, handing ``fn`` the word (``range_query(word=True)``).
+
+        Index-free grids only, where ``PACKED_POINTS`` holds; returns whether it packed
+        (otherwise the grid is unchanged and the caller keeps its word array). The grid
+        drops its point arrays: a caller that shares them as its positions releases its
+        reference too, and the grid's 12 bytes plus the caller's 4 per point become 16."""
+        if self._indexed:
+            raise ValueError("HashGrid.pack(): only an index-free grid (index=False) takes a word")
+        if not PACKED_POINTS or self.n_points == 0:
+            return False
+        if not _is_word_array(word) or dr.width(word) != self.n_points:
+            raise ValueError(f"HashGrid.pack(): `word` must be one mi.UInt32/Int32/Float of "
+                             f"{self.n_points} lanes, got {type(word).__name__}")
+        x = self._sorted_points()
+        self._packed = interleave([x.x, x.y, x.z, word])
+        self._points, self._word = None, True
+        return True
 
     @property
     def sorted_positions(self) -> mi.Point3f:
@@ -447,18 +545,19 @@ class HashGrid:
         points are then contiguous in memory, which measured about 2x faster than gathering
         by original index (4 M points, 50 per query).
         """
-        if self.order is None:
+        order = self.order
+        if order is None:
             raise ValueError("HashGrid.permute(): the order was released")
         leaves = []
         _tree_map(leaves.append, values)
         if 1 < len(leaves) <= 4 and self.n_points <= PACKET_POINTS and \
-                all(_is_word_array(x) and dr.width(x) == dr.width(self.order)
+                all(_is_word_array(x) and dr.width(x) == dr.width(order)
                     for x in leaves):
             # Through packets (gather_interleaved): one random read per point, not per array.
-            it = iter(gather_interleaved(interleave(leaves), self.order,
+            it = iter(gather_interleaved(interleave(leaves), order,
                                          [type(x) for x in leaves]))
             return _tree_map(lambda v: next(it), values)
-        return _tree_map(lambda v: dr.gather(type(v), v, self.order), values)
+        return _tree_map(lambda v: dr.gather(type(v), v, order), values)
 
     def coherent_order(self, p: mi.Point3f) -> mi.UInt32:
         """Permutation of query points that sorts them by grid slot.
@@ -539,7 +638,8 @@ class HashGrid:
     def _traverse(self, p: mi.Point3f, r: mi.Float, r2: mi.Float, state, step: Callable,
                   active: mi.Bool, sorted_index: bool, label: str, unroll: int,
                   scan: int = 0):
-        """Run ``state = step(state, j, d2, mask, x)`` over the points within ``r2`` of ``p``.
+        """Run ``state = step(state, j, d2, mask, x, w)`` over the points within ``r2`` of
+        ``p``; ``w`` the caller's word where :meth:`pack` put one, else None.
 
         One symbolic loop (module docstring). Each iteration either takes the next
         ``unroll`` points of the current range, calling ``step`` on each, or (``scan`` > 0)
@@ -561,36 +661,52 @@ class HashGrid:
         def cond(cell, j, end, st):
             return (j < end) | more_cells(cell)
 
+        packed, points, order = self._packed, self._points, self._order
+
         def point(cell, j, end, free):
-            """The point at the cursor: (there is one, it is inside, d2, x)."""
+            """The point at the cursor: (there is one, it is inside, d2, x, w); w is the
+            packet's fourth word (None for unpacked points)."""
             has_pt = (j < end) & free
-            x = dr.gather(mi.Point3f, self.points, j, has_pt)
+            if packed is not None:
+                q = dr.gather(mi.Vector4f, packed, j, has_pt)
+                x, w = mi.Point3f(q.x, q.y, q.z), dr.reinterpret_array(mi.UInt32, q.w)
+            else:
+                x, w = dr.gather(mi.Point3f, points, j, has_pt), None
             cj = self._cell_of(x)
             own = (cj.x == cell.x) & (cj.y == cell.y) & (cj.z == cell.z)
             d2 = dr.squared_norm(x - p)
-            return has_pt, has_pt & own & (d2 <= r2), d2, x
+            return has_pt, has_pt & own & (d2 <= r2), d2, x, w
 
-        def index(j, mask):
-            # The original index is read only for points inside (masked gather).
-            return j if (sorted_index or not self._indexed) else \
-                dr.gather(mi.UInt32, self.order, j, mask)
+        def index(j, w, mask):
+            # The original index is read only for points inside (masked gather), or comes
+            # with the packet.
+            if sorted_index or not self._indexed:
+                return j
+            return w if packed is not None else dr.gather(mi.UInt32, order, j, mask)
+
+        def word(w):
+            return w if self._word else None
 
         def body(cell, j, end, st):
             # ---------------------- Points at the cursor ----------------------
             if scan:
                 found, sel = mi.Bool(False), mi.UInt32(0)
                 d2_sel, x_sel = mi.Float(0.0), mi.Point3f(0.0)
+                w_sel = None if packed is None else mi.UInt32(0)
                 for _ in range(scan):
-                    has_pt, inside, d2, x = point(cell, j, end, ~found)
+                    has_pt, inside, d2, x, w = point(cell, j, end, ~found)
                     sel = dr.select(inside, j, sel)
                     d2_sel = dr.select(inside, d2, d2_sel)
                     x_sel = dr.select(inside, x, x_sel)
+                    if w is not None:
+                        w_sel = dr.select(inside, w, w_sel)
                     found |= inside
                     j = dr.select(has_pt, j + 1, j)
-                st = step(st, dr.select(found, index(sel, found), 0), d2_sel, found, x_sel)
+                st = step(st, dr.select(found, index(sel, w_sel, found), 0), d2_sel, found,
+                          x_sel, word(w_sel))
             for _ in range(0 if scan else unroll):
-                has_pt, mask, d2, x = point(cell, j, end, True)
-                st = step(st, dr.select(has_pt, index(j, mask), 0), d2, mask, x)
+                has_pt, mask, d2, x, w = point(cell, j, end, True)
+                st = step(st, dr.select(has_pt, index(j, w, mask), 0), d2, mask, x, word(w))
                 j = dr.select(has_pt, j + 1, j)
 
             # ---------------------- Range exhausted: next cell of the box ----------------------
@@ -616,7 +732,8 @@ class HashGrid:
     # ------------------------------------------------------------------ queries
 
     def range_query(self, p: mi.Point3f, radius, fn: Callable, init, active=None,
-                    sorted_index: bool = False, position: bool = False, scan: int = 0):
+                    sorted_index: bool = False, position: bool = False, scan: int = 0,
+                    word: bool = False):
         """Accumulate ``fn`` over every stored point within ``radius`` of each query point.
 
         For each query lane, visits every stored point ``j`` with
@@ -642,6 +759,9 @@ class HashGrid:
                 to read data prepared once with :meth:`permute` (faster: coherent memory).
             position: call ``fn(j, d2, mask, x)`` with the point's position ``x``
                 (``mi.Point3f``), which the query has read already.
+            word: call ``fn(j, d2, mask, x, w)`` (``position`` implied) with the word
+                :meth:`pack` put beside the point, read with it (``mi.UInt32``), or None
+                where the grid is not packed (``fn`` then reads the word by ``j`` itself).
             scan: 0 calls ``fn`` on each of the 2 points an iteration takes. ``k > 0``: an
                 iteration looks at up to ``k`` points, stops at the first one inside and
                 calls ``fn`` once, on it, so ``fn`` runs about once per point inside rather
@@ -665,9 +785,10 @@ class HashGrid:
                     dr.zeros(mi.UInt32, n_q))
         act = self._query_mask(p, r, active)
 
-        def step(st, j, d2, mask, x):
+        def step(st, j, d2, mask, x, w):
             acc, cnt = st
-            value = fn(j, d2, mask, x) if position else fn(j, d2, mask)
+            value = fn(j, d2, mask, x, w) if word else \
+                fn(j, d2, mask, x) if position else fn(j, d2, mask)
             return _masked_add(acc, value, mask), dr.select(mask, cnt + 1, cnt)
 
         return self._traverse(p, r, r * r, (init, dr.zeros(mi.UInt32, n_q)), step, act,
@@ -683,7 +804,7 @@ class HashGrid:
             return dr.zeros(mi.UInt32, n_q)
         act = self._query_mask(p, r, active)
         return self._traverse(p, r, r * r, dr.zeros(mi.UInt32, n_q),
-                              lambda c, j, d2, mask, x: dr.select(mask, c + 1, c), act, True,
+                              lambda c, j, d2, mask, x, w: dr.select(mask, c + 1, c), act, True,
                               "pmint.HashGrid.count", _UNROLL)
 
     def knn(self, p: mi.Point3f, k: int, r_max, active=None) -> tuple[mi.Float, mi.UInt32]:
@@ -808,7 +929,7 @@ class HashGrid:
         tracking their number and maximum. Returns ``(state, total, mx)``."""
         n = dr.width(p)
 
-        def step(st, j, d2, mask, x):
+        def step(st, j, d2, mask, x, w):
             inner, total, mx = st
             m = mask & (d2 > lo)
             return (update(inner, d2, m), dr.select(m, total + 1, total),
