@@ -202,7 +202,7 @@ def bench_cache(n_lookups, repeats, scene_file, grids):
     maps = pm.build_maps(scene, 0)
     dr.sync_thread()
     cache = maps["irradiance_cache"]
-    m = dr.width(cache.position)
+    m = len(cache)
     print(f"[irradiance cache: {os.path.basename(scene_file)}, photonmapper defaults "
           f"({pm.stats['global_photons_stored']:,} global photons, maps in "
           f"{time.perf_counter() - t0:.2f} s): {m:,} cache points, radius {cache.radius:.4g}, "
@@ -210,8 +210,9 @@ def bench_cache(n_lookups, repeats, scene_file, grids):
     # Gather-ray hits: cosine rays from random cache points (both sides of the surface).
     rng = np.random.default_rng(5)
     pick = mi.UInt32(rng.integers(0, m, n_lookups).astype(np.uint32))
-    o = dr.gather(mi.Point3f, cache.position, pick)
-    nrm = mi.Normal3f(oct_decode(dr.gather(mi.UInt32, cache.normal_code, pick), CACHE_NORMAL_BITS))
+    o = dr.gather(mi.Point3f, cache.points(), pick)
+    nrm = mi.Normal3f(oct_decode(dr.gather(mi.UInt32, cache.normal_codes(), pick),
+                                 CACHE_NORMAL_BITS))
     s = mi.Point2f(mi.Float(rng.random(n_lookups, dtype=np.float32)),
                    mi.Float(rng.random(n_lookups, dtype=np.float32)))
     d = mi.Frame3f(nrm).to_world(mi.warp.square_to_cosine_hemisphere(s))
@@ -240,7 +241,9 @@ def bench_cache(n_lookups, repeats, scene_file, grids):
     for gname, cls in grids[:-1]:
         # A baseline grid class over the same cache (indexed: fn gets original indices,
         # which are the cache arrays' order).
-        c2 = dataclasses.replace(cache, grid=cls(cache.position, cache.radius))
+        # (unpacked: a baseline grid.py may not know HashGrid.pack)
+        c2 = dataclasses.replace(cache, position=cache.points(), normal_code=cache.normal_codes(),
+                                 packed=False, grid=cls(cache.points(), cache.radius))
 
         def f(c2=c2):
             L, found = cached_radiance(c2, si, si.bsdf(), valid)

@@ -49,8 +49,8 @@ elif what == 'sppm_pass':
     pm = trace_photons(scene, n)
     records = len(pm)
     grid = HashGrid(pm.position, 0.02, table_size=len(pm), index=False)
-    pm = pm.in_grid_order(grid)
-    dr.eval(pm.flux_code, grid.cell_offsets)
+    pm = pm.in_grid_order(grid).pack(grid)     # (as sppm's gather: PhotonMap.pack)
+    dr.eval(grid.cell_offsets)
 else:
     integ = mi.load_dict({'type': 'photonmapper', 'global_photons': n, 'caustic_photons': 0,
                           'direct_samples': 1, 'glossy_samples': 1})

@@ -308,8 +308,9 @@ def test_irradiance_cache_lookups_match_brute_force():
     scene = load_scene("cornell-box", res=8)
     pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000, "caustic_photons": 0})
     cache = pm.build_maps(scene, 3)["irradiance_cache"]
-    m = dr.width(cache.position)
-    P = np.stack([c.numpy() for c in (cache.position.x, cache.position.y, cache.position.z)], 1)
+    pos = cache.points()
+    m = dr.width(pos)
+    P = np.stack([c.numpy() for c in (pos.x, pos.y, pos.z)], 1)
     nrm = cache.normal
     N = np.stack([c.numpy() for c in (nrm.x, nrm.y, nrm.z)], 1)
     E = cache.irradiance(dr.arange(mi.UInt32, m))
@@ -356,7 +357,7 @@ def _cache_inputs(scene_dict_or_scene, photons, seed):
     photon_map, grid = maps["global_map"], maps["global_map_grid"]
     n = len(photon_map)
     idx = dr.compress(_is_cache_point(dr.arange(mi.UInt32, n), 4))
-    p = dr.gather(mi.Point3f, photon_map.position, idx)
+    p = photon_map.gather_position(idx)
     n_o = photon_map.gather_normal(idx)
     k = max(pm.lookup_size // 4, 8)
     r = min(maps["radius_global"], density_radius(n, pm.stats["scene"].smooth_area, k, 1.0))
@@ -385,7 +386,7 @@ def test_dense_cache_points_read_thinned_photons_exactly():
     E = cache_irradiance(photons, grid, p, n_o, r, k, 4)
     E = np.asarray(E[0], dtype=np.float64)
     n = len(photons)
-    X, WI, N = _np3(photons.position), _np3(photons.wi), _np3(photons.normal)
+    X, WI, N = _np3(photons.points()), _np3(photons.wi), _np3(photons.normal)
     phi = np.asarray(photons.flux[0], dtype=np.float64)
     j = dr.arange(mi.UInt32, n)
     free = ~np.asarray(_is_cache_point(j, 4))
@@ -454,7 +455,7 @@ def test_dense_cache_points_estimate_the_disk_average_under_a_point_light(monkey
     n = len(photons)
     j = dr.arange(mi.UInt32, n)
     free = ~np.asarray(est._is_cache_point(j, 4))
-    X, phi_j = _np3(photons.position), np.asarray(photons.flux[0], dtype=np.float64)
+    X, phi_j = _np3(photons.points()), np.asarray(photons.flux[0], dtype=np.float64)
     tree, rng = cKDTree(X), np.random.default_rng(1)
     for lv in range(1, level.max() + 1):
         pts = np.flatnonzero(level == lv)
@@ -490,7 +491,7 @@ def test_cache_irradiance_per_photon_depth_limit():
         np.testing.assert_array_equal(np.asarray(out[-1][c]), np.asarray(E_all[c]))
     out, limits = out[:-1], limits[:-1]
     n = len(photons)
-    X, WI, N = _np3(photons.position), _np3(photons.wi), _np3(photons.normal)
+    X, WI, N = _np3(photons.points()), _np3(photons.wi), _np3(photons.normal)
     phi = np.asarray(photons.flux[0], dtype=np.float64)
     depth = np.asarray(photons.depth)
     assert (depth > 5).sum() > 0.05 * n      # every limit leaves photons out
@@ -539,7 +540,7 @@ def test_cache_lookup_per_lane_limits():
     maps = pm.build_maps(scene, 2)
     cache = maps["irradiance_cache"]
     assert cache.limits == (1, 2, 3, 4, 5) and cache.deepest == 6
-    q = cache.position
+    q = cache.points()
     nq = cache.normal
     n = dr.width(q)
     choices = np.array([0, 1, 2, 3, 4, 5, 6, 9])
@@ -793,3 +794,25 @@ def test_a_max_depth_no_photon_reaches_limits_nothing():
     assert pm._limited and pm.chain_loops() and pm.segments_left(3) == 9
     assert "depth_limits" not in pm.stats["left_out"]
     assert maps["irradiance_cache"].limits == pm.cache_limits() == tuple(range(1, 11))
+
+
+def test_packed_irradiance_cache_renders_bit_for_bit(monkeypatch):
+    """An irradiance cache whose normal codes ride in its grid's packets (HashGrid.pack,
+    search.grid.PACKED_POINTS) renders what the unpacked cache renders, bit for bit, and
+    keeps its points and normals readable."""
+    import pmint.search.grid as G
+    scene = load_scene("cornell-box-spheres", res=24)
+    imgs, caches = [], []
+    for packs in (True, False):
+        monkeypatch.setattr(G, "PACKED_POINTS", packs)
+        pm = mi.load_dict({"type": "photonmapper", "global_photons": 20_000,
+                           "caustic_photons": 5_000})
+        imgs.append(np.array(mi.render(scene, integrator=pm, spp=2, seed=3)))
+        cache = pm.build_maps(scene, 3)["irradiance_cache"]
+        assert cache.packed == packs and (cache.position is None) == packs
+        caches.append([np.array(x) for x in (cache.points().x, cache.normal_codes(),
+                                              cache.irradiance_code)])
+    assert imgs[0].mean() > 0
+    np.testing.assert_array_equal(imgs[0], imgs[1])
+    for a, b in zip(*caches):
+        np.testing.assert_array_equal(a, b)

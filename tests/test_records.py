@@ -135,3 +135,35 @@ def test_records_in_grid_order_through_packets_and_array_by_array(variant, monke
     for a, b in zip(*out):
         np.testing.assert_array_equal(a, b)
     del scene
+
+
+@pytest.mark.parametrize("variant", ["llvm_ad_rgb", "llvm_ad_mono"])
+def test_packed_map_reads_the_same_records(variant, monkeypatch):
+    """PhotonMap.pack: direction codes in the grid's packets, (normal | depth, flux) in 8-byte
+    pairs; every record reads back as the unpacked map's (wi, nd, flux, both through
+    gather_nd_flux), and where the grid does not pack (PACKED_POINTS false) the map is
+    returned unchanged."""
+    mi.set_variant(variant)
+    import pmint.search.grid as G
+    from pmint.search.grid import HashGrid
+    from pmint.tracing.photons import trace_photons
+    from conftest import closed_sphere
+    scene = mi.load_dict(closed_sphere())
+    for packs in (True, False):
+        monkeypatch.setattr(G, "PACKED_POINTS", packs)
+        pm = trace_photons(scene, 3000, seed=4)
+        grid = HashGrid(pm.position, 0.1, index=False)
+        pm = pm.in_grid_order(grid)
+        n = len(pm)
+        j = mi.UInt32(np.random.default_rng(5).permutation(n).astype(np.uint32))
+        want = [np.array(x) for x in (pm.gather_wi(j), pm.gather_nd(j), pm.gather_flux(j))]
+        packed = pm.pack(grid)
+        assert (packed is pm) == (not packs) and grid.packed == packs and len(packed) == n
+        if packs:
+            assert packed.position is None and packed.wi_code is None and packed.nd_code is None
+        nd, flux_of = packed.gather_nd_flux(j, True)
+        got = [np.array(x) for x in (packed.gather_wi(j), packed.gather_nd(j),
+                                     packed.gather_flux(j), nd, flux_of(True))]
+        for g, w in zip(got, want + want[1:]):
+            np.testing.assert_array_equal(g, w)
+    del scene

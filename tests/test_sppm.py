@@ -409,3 +409,20 @@ def test_merging_many_partials_keeps_precision():
     for w in range(workers):
         acc32 += x[w].astype(np.float32)
     assert np.abs(acc32 / (workers * iters) / exact - 1).max() > 1e-6
+
+
+@pytest.mark.parametrize("name", ["cornell-box", "glossy", "fog-cornell-box"])
+def test_packed_photons_gather_bit_for_bit(name, monkeypatch):
+    """The gather over packed photon maps (PhotonMap.pack, search.grid.PACKED_POINTS) sums
+    what the unpacked maps sum, bit for bit: only Lambertian surfaces (the per-photon BSDF
+    untraced), glossy lobes (evaluated per photon), a medium (volume photons unpacked);
+    sppm with max_depth 4 (a photon-depth limit per visible point)."""
+    import pmint.search.grid as G
+    scene = load_scene(name, res=24)
+    imgs = []
+    for packs in (True, False):
+        monkeypatch.setattr(G, "PACKED_POINTS", packs)
+        integ = sppm(photon_count=20_000, max_depth=4)
+        imgs.append(np.array(mi.render(scene, integrator=integ, spp=3, seed=7)))
+    assert imgs[0].mean() > 0
+    np.testing.assert_array_equal(imgs[0], imgs[1])

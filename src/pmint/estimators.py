@@ -21,8 +21,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .tracing.records import (decode_flux, encode_flux, flux_scale_for, oct_decode, oct_encode,
-                              position_key, unpack_depth, unpack_normal)
+from .tracing.records import (WI_BITS, decode_flux, encode_flux, flux_scale_for, oct_decode,
+                              oct_encode, position_key, unpack_depth, unpack_normal)
 from .tracing.transport import diffuse_only, has_smooth_transmission
 from .util import concat, no_single_lane, uint32_from_numpy
 
@@ -57,9 +57,10 @@ def delta_context(mode=None) -> mi.BSDFContext:
 def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
                 transmission: bool = False, lambertian: bool = False,
                 only_lambertian: bool = False):
-    """The per-photon term every density estimate shares: ``term(j, mask, x=None) -> (f_r Φ_p,
-    ok)``; ``x`` is the photon's position where the grid query passes it (``position=True``),
-    None reads it.
+    """The per-photon term every density estimate shares: ``term(j, mask, x=None, w=None) ->
+    (f_r Φ_p, ok)``; ``x`` is the photon's position where the grid query passes it
+    (``position=True``), None reads it; ``w`` its direction's code where a packed map's grid
+    passes it (``word=True``, ``PhotonMap.pack``), None reads it.
 
     f_r uses the non-delta lobes; photons arriving from the other side of the surface
     than the viewer are skipped (the seed tests dot(ω_p, N) > 0; comparing with the
@@ -97,9 +98,9 @@ def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
         side = dr.sign(mi.Frame3f.cos_theta(si.wi))
         f_lamb = bsdf.eval(ctx, si, mi.Vector3f(0.0, 0.0, side), lamb)
 
-    def term(j, mask, x_j=None):
+    def term(j, mask, x_j=None, w=None):
         # The records are decoded here, in the query kernel (tracing/records.py).
-        wi = photons.gather_wi(j, mask)
+        wi = oct_decode(w, WI_BITS) if w is not None else photons.gather_wi(j, mask)
         same = dr.dot(wi, si.n) * view_side > 0
         ok = mask & same
         # The normal of the photon's side: n_view, or its opposite for a transmitted photon.
@@ -113,14 +114,14 @@ def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
         # tangent plane and its surface faces another way; photons round concave corners
         # (in front of the plane) and on gently curved surfaces (normals nearly parallel)
         # are kept as before (tests/test_stiff.py::test_light_enclosed_in_opaque_box).
-        nd = photons.gather_nd(j, mask)
+        nd, flux_of = photons.gather_nd_flux(j, mask)
         n_j = unpack_normal(nd)
         if x_j is None:
-            x_j = dr.gather(mi.Point3f, photons.position, j, mask)
+            x_j = photons.gather_position(j, mask)
         ok &= (dr.dot(n_j, n_side) >= 0.5) | (dr.dot(x_j - si.p, n_side) >= 0.0)
         if depth_limit is not None:
             ok &= unpack_depth(nd) <= depth_limit
-        flux = photons.gather_flux(j, ok)
+        flux = flux_of(ok)
         wo = si.to_local(wi)
         # BSDF.eval returns f·|cos θ_o|; the density estimate needs f alone.
         if only_lambertian:
@@ -157,12 +158,13 @@ def photon_radiance(photons, grid, si: mi.SurfaceInteraction3f, bsdf, radius,
     term = photon_term(photons, si, bsdf, depth_limit, transmission, lambertian,
                        only_lambertian)
 
-    def contribution(j, d2, mask, x):
-        value, _ = term(j, mask, x)
+    def contribution(j, d2, mask, x, w):
+        value, _ = term(j, mask, x, w)
         return value * kernel_weight(kernel, d2, r2)
 
+    # (word=True: a packed map's direction codes come with the positions, PhotonMap.pack)
     acc, count = grid.range_query(si.p, radius, contribution, mi.Spectrum(0.0), active,
-                                  position=True)
+                                  word=True)
     norm = dr.pi * r2 * _KERNEL_AREA[kernel]
     L = dr.select(active & (r2 > 0), acc / dr.maximum(norm, 1e-30), 0.0)
     return mi.Spectrum(L), count
@@ -239,8 +241,9 @@ def knn_radius(grid, p, k: int, r_max: float, active=True, r_guess: float | None
 
 @dataclass
 class IrradianceCache:
-    position: object   # mi.Point3f of the chosen photons, in grid order
+    position: object   # mi.Point3f of the chosen photons, in grid order (None: ``packed``)
     normal_code: object  # mi.UInt32, octahedral normal turned to the side light arrived from
+                         # (None: ``packed``)
     irradiance_code: object  # E at each point: RGB shared-exponent codes (mono: float32)
     scale: object      # opaque mi.Float: the codes' scale (tracing/records.encode_flux)
     grid: object       # HashGrid over the points (index-free: the arrays are in its order)
@@ -253,13 +256,26 @@ class IrradianceCache:
     level_codes: object = None
     #: Segments of the longest photon the map holds: a limit at or above counts all of them.
     deepest: int = 0
+    #: The points and their normal codes live in the grid's 16-byte packets (HashGrid.pack:
+    #: a lookup reads both with one packet gather); ``position`` and ``normal_code`` are None.
+    packed: bool = False
 
     def __len__(self) -> int:
-        return dr.width(self.normal_code)
+        return self.grid.n_points
+
+    def points(self) -> mi.Point3f:
+        """The cache points in grid order (a copy where ``packed``)."""
+        return self.grid.points if self.position is None else self.position
+
+    def normal_codes(self) -> mi.UInt32:
+        """The normal codes in grid order (a copy where ``packed``)."""
+        if self.normal_code is not None:
+            return self.normal_code
+        return dr.reinterpret_array(mi.UInt32, self.grid._packed_view().w)
 
     @property
     def normal(self) -> mi.Normal3f:
-        return oct_decode(self.normal_code, CACHE_NORMAL_BITS)
+        return oct_decode(self.normal_codes(), CACHE_NORMAL_BITS)
 
     def level_offset(self, limit, active=True):
         """(offset, covered) of photon-depth limits ``limit`` (an int or ``mi.UInt32`` per
@@ -402,9 +418,10 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int, limit
         # dense level compiles none.
         skip_cache = dr.opaque(mi.Bool, all_photons)
 
-        def irradiance(j, d2, mask):
-            wi = pm_l.gather_wi(j, mask)
-            nd = pm_l.gather_nd(j, mask)
+        def irradiance(j, d2, mask, x, w):
+            # (w: the direction's code where pm_l is packed, PhotonMap.pack)
+            wi = oct_decode(w, WI_BITS) if w is not None else pm_l.gather_wi(j, mask)
+            nd, flux_of = pm_l.gather_nd_flux(j, mask)
             nj = unpack_normal(nd)
             ok = mask & (dr.dot(wi, n_q) > 0) & (dr.dot(nj, n_q) > 0.5)
             # Only the photons that are not cache points (scaled by n / their count below).
@@ -416,7 +433,7 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int, limit
             # photons that estimate their irradiance are then disjoint subsets (a thinning),
             # so neither bias remains.
             ok &= ~(skip_cache & _is_cache_point(j, stride))
-            flux = dr.select(ok, pm_l.gather_flux(j, ok), 0.0)
+            flux = dr.select(ok, flux_of(ok), 0.0)
             depth = unpack_depth(nd) if limits else None
             return [flux] + [dr.select(depth <= m, flux, 0.0) for m in lim_op]
 
@@ -425,7 +442,7 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int, limit
         # box and pool, AMD EPYC 2026-12-24; scan=3 0.91-0.95x of 2).
         acc, _ = grid_l.range_query(q, r, irradiance,
                                     [mi.Spectrum(0.0) for _ in range(len(limits) + 1)],
-                                    scan=SCAN_HEAVY)
+                                    scan=SCAN_HEAVY, word=True)
         norm = dr.opaque(mi.Float, scale) / (dr.pi * dr.square(dr.opaque(mi.Float, r)))
         return [mi.Spectrum(a * norm) for a in acc]
 
@@ -458,7 +475,7 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int, limit
             else:
                 n_read = len(pm_l)
                 grid_l = HashGrid(pm_l.position, r, index=False)
-                pm_l = pm_l.in_grid_order(grid_l)
+                pm_l = pm_l.in_grid_order(grid_l).pack(grid_l)
         E_l = irradiance_at(dr.gather(mi.Point3f, p, sel), dr.gather(mi.Normal3f, n_o, sel),
                             grid_l, pm_l, n / max(n_read, 1), pm_l is photons)
         for E_i, E_li in zip(E, E_l):
@@ -479,7 +496,7 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     mean density, points read a thinned-out photon set (``dense_levels``). ``limits``:
     photon-depth limits with an irradiance of their own (:attr:`IrradianceCache.limits`).
     """
-    from .search.grid import HashGrid
+    from .search.grid import PACKET_POINTS, HashGrid
 
     n = len(photons)
     if n == 0:
@@ -488,7 +505,7 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     # independently of where it lies (photons arrive in grid order: every stride-th one of
     # that order favours dense cells, which measured +1.7 % on the sphere furnace).
     idx = dr.compress(_is_cache_point(dr.arange(mi.UInt32, n), stride))
-    p = dr.gather(mi.Point3f, photons.position, idx)
+    p = photons.gather_position(idx)
     n_o = photons.gather_normal(idx)
     dr.eval(p, n_o)
     m = dr.width(idx)
@@ -515,6 +532,12 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     # Levels: E_m per limit, then E (IrradianceCache.level_offset).
     level_codes = concat(codes[1:] + codes[:1]) if limits else None
     deepest = int(dr.max(photons.depth)[0])
+    # The normal codes beside the points (a lookup reads every point it visits: one packet
+    # gather for both where the grid packs, search.grid.PACKED_POINTS).
+    del p
+    if m <= PACKET_POINTS and grid.pack(code):
+        return IrradianceCache(None, None, codes[0], scale, grid, radius, limits, level_codes,
+                               deepest, packed=True)
     return IrradianceCache(grid.points, code, codes[0], scale, grid, radius, limits,
                            level_codes, deepest)
 
@@ -527,14 +550,18 @@ def cache_lookup(cache: IrradianceCache, p, n_view, active=True, limit=None):
     the cache does not hold (:meth:`IrradianceCache.level_offset`) find nothing."""
     offset, covered = cache.level_offset(limit, active)
 
-    def average(j, d2, mask):
-        nj = oct_decode(dr.gather(mi.UInt32, cache.normal_code, j, mask), CACHE_NORMAL_BITS)
+    def average(j, d2, mask, x=None, code=None):
+        if code is None:
+            code = dr.gather(mi.UInt32, cache.normal_code, j, mask)
+        nj = oct_decode(code, CACHE_NORMAL_BITS)
         ok = mask & (dr.dot(nj, n_view) > 0.7)
         return (dr.select(ok, cache.irradiance(j, ok, offset), 0.0),
                 dr.select(ok, 1.0, 0.0))
 
+    # (A packed cache's normal codes come with its points: word=True.)
     (E, w), _ = cache.grid.range_query(p, cache.radius, average,
-                                       (mi.Spectrum(0.0), mi.Float(0.0)), covered)
+                                       (mi.Spectrum(0.0), mi.Float(0.0)), covered,
+                                       **({"word": True} if cache.packed else {}))
     return E, w
 
 

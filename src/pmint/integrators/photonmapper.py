@@ -312,7 +312,8 @@ class PhotonMapper(mi.SamplingIntegrator):
                 # neighbouring memory: random gathers made them memory-bound), the grid an
                 # index of 4-8 bytes per photon that shares the map's positions.
                 grid = HashGrid(pm.position, cell, table_size=len(pm), index=False)
-                pm = pm.in_grid_order(grid)
+                # (packed: one packet read per photon and query, PhotonMap.pack)
+                pm = pm.in_grid_order(grid).pack(grid)
                 maps[name] = pm
             maps[name + "_grid"] = grid
             maps[name + "_guess"] = None if r_typ is None else 1.5 * r_typ

@@ -325,12 +325,13 @@ def gather_photons(photons, grid: HashGrid | None, vp: VisiblePoints, radius,
     term = photon_term(photons, si, si.bsdf(), limit, transmission, lambertian, only_lambertian)
     query = vp.on_surface
 
-    def contribution(j, d2, mask, x):
-        value, ok = term(j, mask, x)
+    def contribution(j, d2, mask, x, w):
+        value, ok = term(j, mask, x, w)
         return value, dr.select(ok, 1.0, 0.0)
 
+    # (word=True: a packed map's direction codes come with the positions, PhotonMap.pack)
     (phi, M), _ = grid.range_query(si.p, radius, contribution,
-                                   (mi.Spectrum(0.0), mi.Float(0.0)), query, position=True,
+                                   (mi.Spectrum(0.0), mi.Float(0.0)), query, word=True,
                                    scan=SCAN_HEAVY)
     return vp.beta * phi, M
 
@@ -683,6 +684,8 @@ class _ProgressivePhotonMapper(mi.SamplingIntegrator):
         grid = HashGrid(pm.position, 2.0 * mean_r, table_size=self._table_size[kind],
                         active=keep, index=False)
         pm = pm.in_grid_order(grid)
+        if kind == "surface":
+            pm = pm.pack(grid)    # (two packet reads per photon in the gather: PhotonMap.pack)
         counts["photons_stored" if kind == "surface" else "volume_photons_stored"] += grid.n_points
         phi, M = gather(pm, grid)
         dr.eval(phi, M)

@@ -125,8 +125,14 @@ class PhotonMap:
     #: estimates σ_s times the fluence, tracing/media.py), wi pointing back along the
     #: photon, depth; the normal word carries no normal.
     volume: "PhotonMap | None" = None
+    #: A packed map (:meth:`pack`): the grid whose packets hold the positions and the
+    #: direction codes, and (``nd_code``, ``flux_code``) as 8-byte pairs.
+    packed_in: object = None
+    pairs: object = None
 
     def __len__(self) -> int:
+        if self.pairs is not None:
+            return dr.width(self.pairs) // 2
         return dr.width(self.nd_code) if self.nd_code is not None else 0
 
     # ------------------------------------------------------------------ in kernels
@@ -134,15 +140,54 @@ class PhotonMap:
     def _scale(self):
         return dr.opaque(mi.Float, self.flux_scale)   # a literal would recompile per map
 
+    @property
+    def packed(self) -> bool:
+        """Positions and direction codes in the grid's packets (:meth:`pack`)."""
+        return self.pairs is not None
+
+    def gather_position(self, j, mask=True) -> mi.Point3f:
+        if self.packed:
+            q = dr.gather(mi.Vector4f, self.packed_in._packed, j, mask)
+            return mi.Point3f(q.x, q.y, q.z)
+        return dr.gather(mi.Point3f, self.position, j, mask)
+
+    def gather_codes(self, j, mask=True) -> tuple:
+        """The raw (flux, wi, nd) codes of records ``j``."""
+        if self.packed:
+            w = dr.gather(mi.Vector4f, self.packed_in._packed, j, mask).w
+            nd, code = self._pair(j, mask)
+            return code, dr.reinterpret_array(mi.UInt32, w), nd
+        return tuple(dr.gather(type(x), x, j, mask)
+                     for x in (self.flux_code, self.wi_code, self.nd_code))
+
+    def _pair(self, j, mask):
+        q = dr.gather(mi.Vector2f, self.pairs, j, mask)
+        code = q.y if dr.size_v(mi.Spectrum) == 1 else dr.reinterpret_array(mi.UInt32, q.y)
+        return dr.reinterpret_array(mi.UInt32, q.x), code
+
     def gather_flux(self, j, mask=True) -> mi.Spectrum:
+        if self.packed:
+            return decode_flux(self._pair(j, mask)[1], self._scale)
         return decode_flux(dr.gather(type(self.flux_code), self.flux_code, j, mask), self._scale)
 
     def gather_wi(self, j, mask=True) -> mi.Vector3f:
-        return oct_decode(dr.gather(mi.UInt32, self.wi_code, j, mask), WI_BITS)
+        return oct_decode(self.gather_codes(j, mask)[1] if self.packed else
+                          dr.gather(mi.UInt32, self.wi_code, j, mask), WI_BITS)
 
     def gather_nd(self, j, mask=True) -> mi.UInt32:
         """The packed normal | depth | caustic word (unpack_normal / unpack_depth)."""
+        if self.packed:
+            return self._pair(j, mask)[0]
         return dr.gather(mi.UInt32, self.nd_code, j, mask)
+
+    def gather_nd_flux(self, j, mask=True):
+        """(normal | depth | caustic word, ``flux(ok)``): the word read where ``mask``
+        holds, and a function giving the flux where ``ok`` (a subset of ``mask``) holds:
+        one 8-byte packet read for both in a packed map, else the flux read by ``ok`` only."""
+        if not self.packed:
+            return self.gather_nd(j, mask), lambda ok: self.gather_flux(j, ok)
+        nd, code = self._pair(j, mask)
+        return nd, lambda ok: decode_flux(code, self._scale)
 
     def gather_normal(self, j, mask=True) -> mi.Normal3f:
         return unpack_normal(self.gather_nd(j, mask))
@@ -150,35 +195,75 @@ class PhotonMap:
     def gather_depth(self, j, mask=True) -> mi.UInt32:
         return unpack_depth(self.gather_nd(j, mask))
 
+    def pack(self, grid) -> "PhotonMap":
+        """This map (in the order of the index-free ``grid``, :meth:`in_grid_order`) packed
+        for queries over ``grid`` that read the records they visit (SPPM's gather, the
+        photonmapper's estimates): ``wi_code`` goes beside each position in the grid's
+        16-byte packets (``HashGrid.pack``; a query hands it to ``fn`` with ``word=True``),
+        ``nd_code`` and ``flux_code`` into one 8-byte pair per record: a photon is read with
+        two packet gathers instead of six 4-byte ones, at the same 24 bytes per record.
+        Measured on an AMD EPYC (AVX2): SPPM's gather kernel 61 -> 40 ms (pool, 256², 250 K
+        paths), images bit-identical. The packed map reads its records through the
+        ``gather_*`` methods and the views (``position``, ``wi_code``, ``nd_code`` and
+        ``flux_code`` are None); :meth:`take` gives an unpacked map.
+
+        Consumes this map (its arrays are released as their packed copies exist: 16 bytes
+        per record above the map's 24 while it runs). Returns it unchanged where the grid
+        does not pack (``search.grid.PACKED_POINTS``) and above ``PACKET_POINTS`` records,
+        where the peak decides how large a pass fits in memory (as in
+        :meth:`in_grid_order`)."""
+        if len(self) == 0 or self.packed or len(self) > PACKET_POINTS:
+            return self
+        wi, self.wi_code = self.wi_code, None
+        self.position = None       # (the grid's arrays: it drops them once packed)
+        if not grid.pack(wi):
+            self.position, self.wi_code = grid.points, wi
+            return self
+        del wi
+        pairs = interleave([self.nd_code, self.flux_code], width=2)
+        self.nd_code = self.flux_code = None
+        return PhotonMap(None, None, None, None, self.n_paths, self.flux_scale, self.n_dropped,
+                         self.n_capped, self.n_rays, self.n_clamped, list(self.emitted_flux),
+                         packed_in=grid, pairs=pairs)
+
     # ------------------------------------------------------------------ whole-map views
+    def _all(self):
+        return dr.arange(mi.UInt32, len(self))
+
+    def points(self) -> mi.Point3f:
+        """The positions (a copy out of the grid's packets where the map is packed)."""
+        return self.packed_in.points if self.packed else self.position
+
     @property
     def flux(self) -> mi.Spectrum:
+        if self.packed:
+            return self.gather_flux(self._all())
         return decode_flux(self.flux_code, self._scale)
 
     @property
     def wi(self) -> mi.Vector3f:
-        return oct_decode(self.wi_code, WI_BITS)
+        return oct_decode(self.gather_codes(self._all())[1] if self.packed else self.wi_code,
+                          WI_BITS)
 
     @property
     def normal(self) -> mi.Normal3f:
-        return unpack_normal(self.nd_code)
+        return unpack_normal(self.gather_nd(self._all()) if self.packed else self.nd_code)
 
     @property
     def depth(self) -> mi.UInt32:
-        return unpack_depth(self.nd_code)
+        return unpack_depth(self.gather_nd(self._all()) if self.packed else self.nd_code)
 
     @property
     def caustic(self) -> mi.Bool:
-        return unpack_caustic(self.nd_code)
+        return unpack_caustic(self.gather_nd(self._all()) if self.packed else self.nd_code)
 
     def select(self, mask) -> "PhotonMap":
-        """The records where ``mask`` holds (same bookkeeping)."""
+        """The records where ``mask`` holds (same bookkeeping; unpacked)."""
         return self.take(dr.compress(mask))
 
     def take(self, idx) -> "PhotonMap":
-        """The records at indices ``idx``, in that order (same bookkeeping)."""
-        g = lambda x: dr.gather(type(x), x, idx)
-        return PhotonMap(g(self.position), g(self.flux_code), g(self.wi_code), g(self.nd_code),
+        """The records at indices ``idx``, in that order (same bookkeeping; unpacked)."""
+        return PhotonMap(self.gather_position(idx), *self.gather_codes(idx),
                          self.n_paths, self.flux_scale, self.n_dropped, self.n_capped,
                          self.n_rays, self.n_clamped, list(self.emitted_flux))
 
