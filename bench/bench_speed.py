@@ -26,6 +26,10 @@ eye pass without its connections). ``--integrators ...,sppm``
 times one sppm iteration of 250 K photon paths too, against issue #12's target for it:
 at most 2 x path's render plus the time of tracing the 250 K photon paths alone (timed in
 the same turns); its summary ratio is scaled so that 2 is the target, like the others.
+``--layouts`` also times each pmint integrator with the grid's other layout of its points
+(``search.grid.PACKED_POINTS`` flipped: 16-byte packets or float arrays, chosen by the CPU),
+as ``name[packets]`` / ``name[arrays]`` in the same turns: the measurement behind that choice,
+to repeat on another machine (the images are the same bit for bit).
 
 Then the per-kernel breakdown of one more render of each, from Dr.Jit's kernel history:
 the largest kernels (time in ms, lanes, IR operations) and the rest summed, so the reader
@@ -123,11 +127,21 @@ def main():
     ap.add_argument("--kernels", type=int, default=6, help="largest kernels listed (0: none)")
     ap.add_argument("--baseline", default="", help="git revision of vcm.py to time as well")
     ap.add_argument("--variant", default="llvm_ad_rgb")
+    ap.add_argument("--layouts", action="store_true",
+                    help="also time pmint's integrators with the grid's other point layout")
     args = ap.parse_args()
     import pmint  # noqa: F401
     import mitsuba as mi
     import drjit as dr
     mi.set_variant(args.variant)
+    import pmint.search.grid as grid_module
+    own = grid_module.PACKED_POINTS
+    other = "arrays" if own else "packets"
+    base = lambda n: n.split("[")[0]  # noqa: E731
+
+    def layout(n):
+        """Set the grid layout ``n`` renders with (``--layouts``)."""
+        grid_module.PACKED_POINTS = (not own) if n.endswith(f"[{other}]") else own
     sys.path.insert(0, os.path.join(ROOT, "tests"))
     from render_utils import load_scene
     from pmint.machine import machine_line
@@ -136,11 +150,16 @@ def main():
           f"{load_avg()}")
     names = ["path"] + (register_baseline(mi, args.baseline) if args.baseline else []) + \
         [n for n in args.integrators.split(",") if n]
+    if args.layouts:
+        names += [f"{n}[{other}]" for n in names if n in ("vcm", "bdpt", "sppm", "ppm")]
+    print(f"grid layout: {'packets' if own else 'arrays'}"
+          + (f" (and {other}, --layouts)" if args.layouts else ""))
     summary = []
     for name in args.scenes.split(","):
         scene = load_scene(name, res=args.res, max_depth=str(args.max_depth))
-        integ = {n: mi.load_dict({"type": n, "max_depth": args.max_depth,
-                                  **({"photon_count": SPPM_PHOTONS} if n == "sppm" else {})})
+        integ = {n: mi.load_dict({"type": base(n), "max_depth": args.max_depth,
+                                  **({"photon_count": SPPM_PHOTONS} if base(n) == "sppm"
+                                     else {})})
                  for n in names}
         trace = []   # sppm: its photon pass alone, timed in the same turns
 
@@ -153,8 +172,10 @@ def main():
             dr.sync_thread()
             return time.perf_counter() - t
         for n in names:                                     # compile
+            layout(n)
             for s in range(2):
                 timed_render(mi, dr, scene, integ[n], 1000 + s)
+        layout("")
         if "sppm" in names:
             timed_trace(999)
         times = {n: [] for n in names}
@@ -162,10 +183,12 @@ def main():
         iters = {n: [] for n in names}
         for rep in range(args.repeats):
             for n in names:
+                layout(n)
                 w, c, i = timed_render(mi, dr, scene, integ[n], rep)
                 times[n].append(w)
                 cpu[n].append(c)
                 iters[n].append(i)
+            layout("")
             if "sppm" in names:
                 trace.append(timed_trace(rep))
         # Ratios per repeat (the integrators took turns), then their median.
@@ -180,7 +203,7 @@ def main():
             r_it, r_w, r_c = rel(iters, n), rel(times, n), rel(cpu, n)
             print(f"  {n:10s} {statistics.median(iters[n]) * 1e3:8.1f} {spread:>16s} "
                   f"{r_it:9.2f}x {r_w:11.2f}x {r_c:8.2f}x{tgt}")
-            if n == "sppm":
+            if base(n) == "sppm" and "sppm" in names:
                 # Per turn: the iteration over 2 x path's render plus the photons' tracing.
                 r_it = statistics.median(i / (SPPM_TARGET * p + t) * SPPM_TARGET for i, p, t
                                          in zip(iters[n], iters["path"], trace))
@@ -202,17 +225,20 @@ def main():
                       f"render {over(times):.2f}")
         if args.kernels:
             for n in names:
-                total, launches, rows, rest, other, compiled = breakdown(
+                layout(n)
+                total, launches, rows, rest, non_jit, compiled = breakdown(
                     mi, dr, scene, integ[n], args.kernels)
                 print(f"  -- {n}: {launches} launches, kernels {total:.1f} ms"
                       + (f" ({compiled} compiled!)" if compiled else ""))
                 for ms, size, ops, _ in rows:
                     print(f"       {ms:8.2f} ms  {size:9d} lanes  {ops:6d} ops")
-                print(f"       {rest:8.2f} ms  the other JIT kernels; {other:.2f} ms non-JIT")
+                print(f"       {rest:8.2f} ms  the other JIT kernels; {non_jit:.2f} ms non-JIT")
+            layout("")
     print(f"\n== ratios to path at 1 spp: iteration, whole render, render CPU ({load_avg()})")
     for name, n, r_it, r_w, r_c, target in summary:
         ok = "" if target is None else "  ok" if r_it <= target else "  over target"
-        note = "  (sppm: iteration x 2 / (2 x path + photon tracing))" if n == "sppm" else ""
+        note = "  (sppm: iteration x 2 / (2 x path + photon tracing))" if base(n) == "sppm" \
+            else ""
         print(f"  {name:22s} {n:10s} {r_it:5.2f}x {r_w:5.2f}x {r_c:5.2f}x{ok}{note}")
 
 
