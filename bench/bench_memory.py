@@ -44,7 +44,7 @@ if what == 'trace':
     stored = sum(dr.width(c) * dr.itemsize_v(c) for c in (pm.position.x, pm.position.y,
                  pm.position.z, pm.flux_code, pm.wi_code, pm.nd_code))
 elif what == 'sppm_pass':
-    # One SPPM photon pass: the trace, the index-free grid, the map in grid order.
+    # One SPPM photon pass: the trace, the index-free grid, the map in grid order, packed.
     from pmint.search.grid import HashGrid
     pm = trace_photons(scene, n)
     records = len(pm)
