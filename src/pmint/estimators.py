@@ -271,7 +271,7 @@ class IrradianceCache:
         """The normal codes in grid order (a copy where ``packed``)."""
         if self.normal_code is not None:
             return self.normal_code
-        return dr.reinterpret_array(mi.UInt32, self.grid._packed_view().w)
+        return self.grid.read(dr.arange(mi.UInt32, len(self)))[1]
 
     @property
     def normal(self) -> mi.Normal3f:

@@ -506,6 +506,16 @@ class HashGrid:
         """Whether queries read the points as 16-byte packets (module docstring, "Layout")."""
         return self._packed is not None
 
+    def read(self, j, mask=True) -> tuple:
+        """(points, words) at sorted positions ``j``: ``mi.Point3f``, and the words
+        :meth:`pack` put beside them (``mi.UInt32``; None where it put none). One packet
+        gather where the grid is packed."""
+        if self._packed is None:
+            return dr.gather(mi.Point3f, self._points, j, mask), None
+        q = dr.gather(mi.Vector4f, self._packed, j, mask)
+        return mi.Point3f(q.x, q.y, q.z), \
+            dr.reinterpret_array(mi.UInt32, q.w) if self._word else None
+
     def release_order(self) -> None:
         """Drop ``order`` (``index=False`` grids, once the caller has permuted its data)."""
         if self._indexed:

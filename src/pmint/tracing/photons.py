@@ -147,16 +147,19 @@ class PhotonMap:
 
     def gather_position(self, j, mask=True) -> mi.Point3f:
         if self.packed:
-            q = dr.gather(mi.Vector4f, self.packed_in._packed, j, mask)
-            return mi.Point3f(q.x, q.y, q.z)
+            return self.packed_in.read(j, mask)[0]
         return dr.gather(mi.Point3f, self.position, j, mask)
+
+    def _wi_code(self, j, mask):
+        if self.packed:
+            return self.packed_in.read(j, mask)[1]
+        return dr.gather(mi.UInt32, self.wi_code, j, mask)
 
     def gather_codes(self, j, mask=True) -> tuple:
         """The raw (flux, wi, nd) codes of records ``j``."""
         if self.packed:
-            w = dr.gather(mi.Vector4f, self.packed_in._packed, j, mask).w
             nd, code = self._pair(j, mask)
-            return code, dr.reinterpret_array(mi.UInt32, w), nd
+            return code, self._wi_code(j, mask), nd
         return tuple(dr.gather(type(x), x, j, mask)
                      for x in (self.flux_code, self.wi_code, self.nd_code))
 
@@ -171,8 +174,7 @@ class PhotonMap:
         return decode_flux(dr.gather(type(self.flux_code), self.flux_code, j, mask), self._scale)
 
     def gather_wi(self, j, mask=True) -> mi.Vector3f:
-        return oct_decode(self.gather_codes(j, mask)[1] if self.packed else
-                          dr.gather(mi.UInt32, self.wi_code, j, mask), WI_BITS)
+        return oct_decode(self._wi_code(j, mask), WI_BITS)
 
     def gather_nd(self, j, mask=True) -> mi.UInt32:
         """The packed normal | depth | caustic word (unpack_normal / unpack_depth)."""
@@ -242,7 +244,7 @@ class PhotonMap:
 
     @property
     def wi(self) -> mi.Vector3f:
-        return oct_decode(self.gather_codes(self._all())[1] if self.packed else self.wi_code,
+        return oct_decode(self._wi_code(self._all(), True) if self.packed else self.wi_code,
                           WI_BITS)
 
     @property
