@@ -167,3 +167,49 @@ def test_packed_map_reads_the_same_records(variant, monkeypatch):
         for g, w in zip(got, want + want[1:]):
             np.testing.assert_array_equal(g, w)
     del scene
+
+
+def test_packed_maps_render_bit_for_bit_on_a_mixed_scene(monkeypatch):
+    """sppm and the photonmapper over packed photon maps (PhotonMap.pack) render what they
+    render over unpacked ones, bit for bit, on a scene of what the bundled ones lack together:
+    rough transmission (photons merged through the surface), a texture, a two-sided card, a
+    point and an area light, with and without a max_depth that limits photon depths."""
+    mi.set_variant("llvm_ad_rgb")
+    import pmint.search.grid as G
+    T = mi.ScalarTransform4f
+    scene = mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "perspective", "fov": 45,
+                   "to_world": T().look_at(origin=[0, 1.2, 4], target=[0, 0.5, 0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 24, "height": 24,
+                            "rfilter": {"type": "box"}}},
+        "floor": {"type": "rectangle", "to_world": T().rotate([1, 0, 0], -90).scale(3),
+                  "bsdf": {"type": "diffuse",
+                           "reflectance": {"type": "checkerboard", "to_uv": T().scale(6)}}},
+        "back": {"type": "rectangle", "to_world": T().translate([0, 1.5, -2]).scale(3),
+                 "bsdf": {"type": "roughplastic", "alpha": 0.2}},
+        "ball": {"type": "sphere", "center": [0, 0.6, 0], "radius": 0.5,
+                 "bsdf": {"type": "roughdielectric", "alpha": 0.1, "int_ior": 1.5}},
+        "card": {"type": "rectangle",
+                 "to_world": T().translate([1.2, 0.5, 0]).rotate([0, 1, 0], 60).scale(0.4),
+                 "bsdf": {"type": "twosided", "bsdf": {"type": "diffuse"}}},
+        "glass": {"type": "sphere", "center": [-1.1, 0.4, 0.3], "radius": 0.35,
+                  "bsdf": {"type": "dielectric"}},
+        "light": {"type": "point", "position": [0.5, 2.5, 1.0],
+                  "intensity": {"type": "rgb", "value": 8.0}},
+        "area": {"type": "rectangle",
+                 "to_world": T().translate([-0.5, 2.6, 0]).rotate([1, 0, 0], 90).scale(0.3),
+                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 5.0}}},
+    })
+    for kind, props in [("sppm", {"photon_count": 20_000, "max_depth": 6}),
+                        ("photonmapper", {"global_photons": 20_000, "caustic_photons": 5_000}),
+                        ("photonmapper", {"global_photons": 20_000, "caustic_photons": 5_000,
+                                          "max_depth": 5})]:
+        imgs = []
+        for packs in (True, False):
+            monkeypatch.setattr(G, "PACKED_POINTS", packs)
+            integ = mi.load_dict({"type": kind, **props})
+            imgs.append(np.array(mi.render(scene, integrator=integ, spp=2, seed=11)))
+        assert imgs[0].mean() > 0 and np.isfinite(imgs[0]).all()
+        np.testing.assert_array_equal(imgs[0], imgs[1], err_msg=f"{kind} {props}")
+    del scene
