@@ -27,11 +27,13 @@ Layout of the sorted points (``PACKED_POINTS``)
     packet gather, the index with it; otherwise as three float arrays and the order, a query
     reading three 4-byte gathers. Same 16 bytes per point, same results bit for bit. An
     index-free grid keeps the three arrays (its caller shares them as its positions) until
-    :meth:`HashGrid.pack` puts one word of the caller's per point beside them (SPPM's photon
-    directions). On an AMD EPYC with AVX2 (2026-12-24, ``bench/bench_grid.py --baseline``,
-    one process) the packets made k-NN 1.66x faster (k = 50, 1 M points: 0.37 -> 0.62 M
-    queries/s) and SPPM's gather kernel 1.5x (pool, 250 K paths); on an Intel Xeon with
-    AVX-512, whose gathers are fast, the arrays had measured 1.3-1.4x faster (2026-12-15).
+    :meth:`HashGrid.pack` puts one word of the caller's per point beside them (photon maps'
+    directions, the irradiance cache's normals). On an AMD EPYC with AVX2 (2026-12-24,
+    ``bench/bench_grid.py --baseline``, one process) the packets made k-NN 1.6-1.75x faster
+    (k = 50, 1 M points: 0.34-0.37 -> 0.55-0.62 M queries/s) and SPPM's gather kernel 1.5x
+    (pool, 250 K paths); on an Intel Xeon with AVX-512, whose gathers are fast, the arrays had
+    measured 1.3-1.4x faster (2026-12-15). ``bench/bench_speed.py --layouts`` compares the two
+    on the integrators, in one process.
 
     The slot of a cell is its Morton code inside blocks of ``2^b`` cells per axis, plus
     Teschner et al.'s (2003) hash of the block coordinates (SmallVCM's hash). Neighbouring
