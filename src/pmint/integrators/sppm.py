@@ -231,15 +231,19 @@ def _visible_points_loop(scene, ray, beta, rng, walk_depth: int,
     (delta lobes followed, emission seen along them added, the ``pick`` at vertices with both
     lobes) as one symbolic loop, like Mitsuba's ``path``, instead of a kernel and a host
     round trip per bounce (221 launches and 35 ms at 256² on cornell-box-spheres). The loop
-    keeps the ray that reaches each pixel's visible point; one ``ray_intersect`` after it
-    gives the interaction there (the same hit: the same ray)."""
+    keeps the ray that reaches each pixel's visible point and its preliminary intersection
+    (``ray_intersect`` is ``ray_intersect_preliminary`` then ``compute_surface_interaction``):
+    the interaction there is computed after the loop from both, the same bit for bit, without
+    carrying a SurfaceInteraction through the loop or tracing the ray again (which took 14-18 %
+    of the loop's kernel, 2026-12-24, pool and glass/chrome box)."""
     n = dr.width(beta)
     ctx = delta_context()
     walk_max = dr.opaque(mi.UInt32, walk_depth)
     hide = dr.opaque(mi.Bool, hide_emitters)
 
-    def body(depth, active, ray, beta, found, v_depth, emitted, pcg):
-        si = scene.ray_intersect(ray, active)
+    def body(depth, active, ray, beta, found, v_depth, emitted, pcg, pi_vp):
+        pi = scene.ray_intersect_preliminary(ray, False, active)
+        si = pi.compute_surface_interaction(ray, mi.RayFlags.All, active)
         seen = active & ((depth > 0) | ~hide)
         emitted[seen] += beta * si.emitter(scene).eval(si, seen)
         bsdf = si.bsdf(ray)
@@ -254,14 +258,16 @@ def _visible_points_loop(scene, ray, beta, rng, walk_depth: int,
         v_depth = dr.select(stop, depth + 1, v_depth)
         beta = dr.select(stop, beta * w_pick, dr.select(alive, beta_next, beta))
         ray = dr.select(alive, spawn_ray(si, si.to_world(bs.wo)), ray)
-        return depth + 1, alive, ray, beta, found, v_depth, emitted, pcg
+        pi_vp = dr.select(stop, pi, pi_vp)
+        return depth + 1, alive, ray, beta, found, v_depth, emitted, pcg, pi_vp
 
     state = (dr.zeros(mi.UInt32, n), dr.full(mi.Bool, True, n), mi.Ray3f(ray), mi.Spectrum(beta),
-             dr.zeros(mi.Bool, n), dr.zeros(mi.UInt32, n), dr.zeros(mi.Spectrum, n), rng.pcg)
-    _, _, ray, beta, found, v_depth, emitted, _ = while_active(
-        state, body, ("depth", "active", "ray", "beta", "found", "v_depth", "emitted", "pcg"),
-        "pmint.sppm.visible_points")
-    si = scene.ray_intersect(ray, found)
+             dr.zeros(mi.Bool, n), dr.zeros(mi.UInt32, n), dr.zeros(mi.Spectrum, n), rng.pcg,
+             dr.zeros(mi.PreliminaryIntersection3f, n))
+    _, _, ray, beta, found, v_depth, emitted, _, pi_vp = while_active(
+        state, body, ("depth", "active", "ray", "beta", "found", "v_depth", "emitted", "pcg",
+                      "pi_vp"), "pmint.sppm.visible_points")
+    si = pi_vp.compute_surface_interaction(ray, mi.RayFlags.All, found)
     beta = dr.select(found, beta, 0.0)
     dr.eval(si, beta, found, v_depth, emitted)
     vp = VisiblePoints(si, beta, found, v_depth, emitted)

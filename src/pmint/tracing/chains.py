@@ -168,14 +168,16 @@ def delta_chain_loop(scene: mi.Scene, ray: mi.Ray3f, beta, pcg, depth, max_depth
     emission of every vertex it reaches times β (walk depth 0 left out if
     ``hide_emitters``) and following delta lobes.
     ``stop_at_smooth``: a lane stops at the first vertex with a non-delta lobe (to be
-    shaded: ``found``), keeping the ray that reached it, so one ``ray_intersect`` of that ray
-    gives the vertex again; else it follows the delta lobes of such vertices too (what the
-    photonmapper's emission-only rays see).
+    shaded: ``found``), keeping the ray that reached it and its preliminary intersection
+    (``ray_intersect`` is ``ray_intersect_preliminary`` then ``compute_surface_interaction``:
+    the vertex again, bit for bit, without tracing the ray again); else it follows the delta
+    lobes of such vertices too (what the photonmapper's emission-only rays see).
 
     Random numbers: ``pcg.next_float32`` three per delta lobe sampled, in the walk's order
     (``pcg`` is advanced in place, as Dr.Jit loops update their state).
-    Returns ``(emitted, found, ray, beta, depth)``: ``depth`` the walk depth of the found
-    vertex.
+    Returns ``(emitted, found, ray, beta, depth, hit)``: ``depth`` the walk depth of the
+    found vertex, ``hit`` its ``mi.PreliminaryIntersection3f`` (None without
+    ``stop_at_smooth``).
     """
     n = max(dr.width(ray.o), dr.width(ray.d), dr.width(beta))
     ctx = delta_context()
@@ -184,8 +186,9 @@ def delta_chain_loop(scene: mi.Scene, ray: mi.Ray3f, beta, pcg, depth, max_depth
     if isinstance(depth, int):
         depth = dr.opaque(mi.UInt32, depth, n)
 
-    def body(depth, active, ray, beta, emitted, found, pcg):
-        si = scene.ray_intersect(ray, active)
+    def body(depth, active, ray, beta, emitted, found, pcg, *hit):
+        pi = scene.ray_intersect_preliminary(ray, False, active)
+        si = pi.compute_surface_interaction(ray, mi.RayFlags.All, active)
         seen = active & ((depth > 0) | ~hide)
         emitted[seen] += beta * si.emitter(scene).eval(si, seen)
         bsdf = si.bsdf(ray)
@@ -193,20 +196,22 @@ def delta_chain_loop(scene: mi.Scene, ray: mi.Ray3f, beta, pcg, depth, max_depth
         if stop_at_smooth:
             found |= smooth
             delta &= ~smooth
+            hit = (dr.select(smooth, pi, hit[0]),)
         delta &= depth < walk_max
         bs, w = bsdf.sample(ctx, si, pcg.next_float32(delta),
                             mi.Point2f(pcg.next_float32(delta), pcg.next_float32(delta)), delta)
         beta = dr.select(delta, beta * w, beta)
         alive = delta & (bs.pdf > 0) & (dr.max(beta, axis=0) > 0)
         ray = dr.select(alive, spawn_ray(si, si.to_world(bs.wo)), ray)
-        return dr.select(alive, depth + 1, depth), alive, ray, beta, emitted, found, pcg
+        return dr.select(alive, depth + 1, depth), alive, ray, beta, emitted, found, pcg, *hit
 
     state = (mi.UInt32(depth), dr.full(mi.Bool, True, n), mi.Ray3f(ray), mi.Spectrum(beta),
-             dr.zeros(mi.Spectrum, n), dr.zeros(mi.Bool, n), pcg)
-    depth, _, ray, beta, emitted, found, _ = while_active(
-        state, body, ("depth", "active", "ray", "beta", "emitted", "found", "pcg"),
-        "pmint.delta_chain_loop")
-    return emitted, found, ray, beta, depth
+             dr.zeros(mi.Spectrum, n), dr.zeros(mi.Bool, n), pcg) + \
+        ((dr.zeros(mi.PreliminaryIntersection3f, n),) if stop_at_smooth else ())
+    depth, _, ray, beta, emitted, found, _, *hit = while_active(
+        state, body, ("depth", "active", "ray", "beta", "emitted", "found", "pcg")
+        + (("hit",) if stop_at_smooth else ()), "pmint.delta_chain_loop")
+    return emitted, found, ray, beta, depth, (hit[0] if hit else None)
 
 
 def delta_chain_emission(scene: mi.Scene, ray: mi.Ray3f, beta, rng, max_depth: int,
@@ -237,14 +242,14 @@ def delta_chain_stages(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, walk: i
     depth = 0
     walk_op = dr.opaque(mi.UInt32, walk) if lane_walk is None else mi.UInt32(lane_walk)
     for stage in range(walk + 1):
-        emitted, found, ray, beta, depth = delta_chain_loop(
+        emitted, found, ray, beta, depth, hit = delta_chain_loop(
             scene, ray, beta, rng.pcg, depth, walk if lane_walk is None else walk_op,
             hide_emitters, True)
         if on_emitted is not None:
             on_emitted(emitted, lanes)
         # (and on_emitted's scatter; inc too: a gather of the last compaction, stored here in
         # the loop's kernel rather than by a kernel of its own at the next one)
-        dr.eval(found, ray, beta, depth, rng.pcg.state, rng.pcg.inc, walk_op)
+        dr.eval(found, ray, beta, depth, hit, rng.pcg.state, rng.pcg.inc, walk_op)
         idx, keep_w = compact(found)
         if dr.width(idx) == 0:
             return
@@ -252,7 +257,8 @@ def delta_chain_stages(scene: mi.Scene, ray: mi.Ray3f, beta, lanes, rng, walk: i
         ray, beta, lanes, depth, rng = g(ray), g(beta) * keep_w, g(lanes), g(depth), rng.take(idx)
         if lane_walk is not None:
             walk_op = g(walk_op)
-        si = scene.ray_intersect(ray)   # the vertex the loop stopped at (the same ray)
+        # The vertex the loop stopped at, from its preliminary intersection (the same ray).
+        si = g(hit).compute_surface_interaction(ray, mi.RayFlags.All)
         dr.eval(si, beta)
         on_smooth(stage, si, beta, lanes, depth)
         # f_r,S part at vertices that have a delta lobe too: the walk goes on through it.
