@@ -191,6 +191,18 @@ def bench_knn(n, nq, repeats, grids, k=50):
               f"{err.max():.1e} over {ok.sum():,} queries)")
 
 
+def _without_words(cls):
+    """``cls`` (a HashGrid class, maybe a baseline's that predates ``range_query(word=True)``)
+    taking ``word=True`` as a query whose points carry no word: ``fn`` gets ``w`` None."""
+    class Grid(cls):
+        def range_query(self, p, radius, fn, init, active=None, word=False, **kw):
+            if not word:
+                return super().range_query(p, radius, fn, init, active, **kw)
+            return super().range_query(p, radius, lambda j, d2, m, x: fn(j, d2, m, x, None),
+                                       init, active, position=True, **kw)
+    return Grid
+
+
 def bench_cache(n_lookups, repeats, scene_file, grids):
     """The photonmapper's final-gather lookups (precomputed irradiance), standalone."""
     import dataclasses
@@ -241,9 +253,11 @@ def bench_cache(n_lookups, repeats, scene_file, grids):
     for gname, cls in grids[:-1]:
         # A baseline grid class over the same cache (indexed: fn gets original indices,
         # which are the cache arrays' order).
-        # (unpacked: a baseline grid.py may not know HashGrid.pack)
+        # (unpacked, and its queries' `word` spelled out: a baseline grid.py may not know
+        # HashGrid.pack)
         c2 = dataclasses.replace(cache, position=cache.points(), normal_code=cache.normal_codes(),
-                                 packed=False, grid=cls(cache.points(), cache.radius))
+                                 packed=False, grid=_without_words(cls)(cache.points(),
+                                                                        cache.radius))
 
         def f(c2=c2):
             L, found = cached_radiance(c2, si, si.bsdf(), valid)

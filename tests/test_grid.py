@@ -790,7 +790,10 @@ def test_pack_puts_the_callers_word_beside_each_point(layout):
     assert np.array(cnt).sum() > 0
 
 
-def test_pack_refuses_indexed_grids_and_bad_words():
+def test_pack_refuses_indexed_grids_bad_words_and_large_sets(monkeypatch):
+    """HashGrid.pack raises for an indexed grid and for a word that is not one 32-bit array
+    of the grid's width, and leaves a grid of more than PACKET_POINTS points unpacked (the
+    peak of writing the packets decides there)."""
     rng = np.random.default_rng(33)
     P = point3f(uniform(rng, 100))
     with pytest.raises(ValueError, match="index-free"):
@@ -801,6 +804,12 @@ def test_pack_refuses_indexed_grids_and_bad_words():
             g.pack(dr.zeros(mi.UInt32, 99))
         with pytest.raises(ValueError, match="word"):
             g.pack(mi.Point3f(0.0))
+        x0 = np.array(g.points.x)
+        monkeypatch.setattr(grid_module, "PACKET_POINTS", 99)
+        assert not g.pack(dr.zeros(mi.UInt32, 100)) and not g.packed
+        monkeypatch.setattr(grid_module, "PACKET_POINTS", 100)
+        assert g.pack(dr.zeros(mi.UInt32, 100)) and g.packed
+        np.testing.assert_array_equal(np.array(g.points.x), x0)
 
 
 def test_interleave_two_and_four_words():

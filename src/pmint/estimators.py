@@ -21,8 +21,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .tracing.records import (WI_BITS, decode_flux, encode_flux, flux_scale_for, oct_decode,
-                              oct_encode, position_key, unpack_depth, unpack_normal)
+from .tracing.records import (decode_flux, encode_flux, flux_scale_for, oct_decode, oct_encode,
+                              position_key, unpack_depth, unpack_normal)
 from .tracing.transport import diffuse_only, has_smooth_transmission
 from .util import concat, no_single_lane, uint32_from_numpy
 
@@ -100,7 +100,7 @@ def photon_term(photons, si: mi.SurfaceInteraction3f, bsdf, depth_limit=None,
 
     def term(j, mask, x_j=None, w=None):
         # The records are decoded here, in the query kernel (tracing/records.py).
-        wi = oct_decode(w, WI_BITS) if w is not None else photons.gather_wi(j, mask)
+        wi = photons.gather_wi(j, mask, w)
         same = dr.dot(wi, si.n) * view_side > 0
         ok = mask & same
         # The normal of the photon's side: n_view, or its opposite for a transmitted photon.
@@ -420,7 +420,7 @@ def cache_irradiance(photons, grid, p, n_o, r: float, k: int, stride: int, limit
 
         def irradiance(j, d2, mask, x, w):
             # (w: the direction's code where pm_l is packed, PhotonMap.pack)
-            wi = oct_decode(w, WI_BITS) if w is not None else pm_l.gather_wi(j, mask)
+            wi = pm_l.gather_wi(j, mask, w)
             nd, flux_of = pm_l.gather_nd_flux(j, mask)
             nj = unpack_normal(nd)
             ok = mask & (dr.dot(wi, n_q) > 0) & (dr.dot(nj, n_q) > 0.5)
@@ -496,7 +496,7 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     mean density, points read a thinned-out photon set (``dense_levels``). ``limits``:
     photon-depth limits with an irradiance of their own (:attr:`IrradianceCache.limits`).
     """
-    from .search.grid import PACKET_POINTS, HashGrid
+    from .search.grid import HashGrid
 
     n = len(photons)
     if n == 0:
@@ -535,7 +535,7 @@ def precompute_irradiance(photons, grid, k: int, r_max: float, area: float,
     # The normal codes beside the points (a lookup reads every point it visits: one packet
     # gather for both where the grid packs, search.grid.PACKED_POINTS).
     del p
-    if m <= PACKET_POINTS and grid.pack(code):
+    if grid.pack(code):
         return IrradianceCache(None, None, codes[0], scale, grid, radius, limits, level_codes,
                                deepest, packed=True)
     return IrradianceCache(grid.points, code, codes[0], scale, grid, radius, limits,
@@ -550,8 +550,8 @@ def cache_lookup(cache: IrradianceCache, p, n_view, active=True, limit=None):
     the cache does not hold (:meth:`IrradianceCache.level_offset`) find nothing."""
     offset, covered = cache.level_offset(limit, active)
 
-    def average(j, d2, mask, x=None, code=None):
-        if code is None:
+    def average(j, d2, mask, x, code):
+        if code is None:   # (an unpacked cache)
             code = dr.gather(mi.UInt32, cache.normal_code, j, mask)
         nj = oct_decode(code, CACHE_NORMAL_BITS)
         ok = mask & (dr.dot(nj, n_view) > 0.7)
@@ -560,8 +560,7 @@ def cache_lookup(cache: IrradianceCache, p, n_view, active=True, limit=None):
 
     # (A packed cache's normal codes come with its points: word=True.)
     (E, w), _ = cache.grid.range_query(p, cache.radius, average,
-                                       (mi.Spectrum(0.0), mi.Float(0.0)), covered,
-                                       **({"word": True} if cache.packed else {}))
+                                       (mi.Spectrum(0.0), mi.Float(0.0)), covered, word=True)
     return E, w
 
 

@@ -512,11 +512,16 @@ class HashGrid:
         """(points, words) at sorted positions ``j``: ``mi.Point3f``, and the words
         :meth:`pack` put beside them (``mi.UInt32``; None where it put none). One packet
         gather where the grid is packed."""
+        x, w = self._read(j, mask)
+        return x, (w if self._word else None)
+
+    def _read(self, j, mask):
+        """(points, fourth words) at sorted positions ``j``; the word (the original index or
+        the caller's) None for unpacked points. What queries and :meth:`read` read."""
         if self._packed is None:
             return dr.gather(mi.Point3f, self._points, j, mask), None
         q = dr.gather(mi.Vector4f, self._packed, j, mask)
-        return mi.Point3f(q.x, q.y, q.z), \
-            dr.reinterpret_array(mi.UInt32, q.w) if self._word else None
+        return mi.Point3f(q.x, q.y, q.z), dr.reinterpret_array(mi.UInt32, q.w)
 
     def release_order(self) -> None:
         """Drop ``order`` (``index=False`` grids, once the caller has permuted its data)."""
@@ -529,13 +534,16 @@ class HashGrid:
         grid's sorted order) beside each point: 16-byte packets (x, y, z, word) that a query
         reads with one packet gather, handing ``fn`` the word (``range_query(word=True)``).
 
-        Index-free grids only, where ``PACKED_POINTS`` holds; returns whether it packed
-        (otherwise the grid is unchanged and the caller keeps its word array). The grid
-        drops its point arrays: a caller that shares them as its positions releases its
-        reference too, and the grid's 12 bytes plus the caller's 4 per point become 16."""
+        Index-free grids only, where ``PACKED_POINTS`` holds and for at most
+        ``PACKET_POINTS`` points (above, the peak while the packets are written, 16 bytes per
+        point beside the arrays, decides how large a set fits in memory: as the build's
+        packets); returns whether it packed (otherwise the grid is unchanged and the caller
+        keeps its word array). The grid drops its point arrays: a caller that shares them as
+        its positions releases its reference too, and the grid's 12 bytes plus the caller's 4
+        per point become 16."""
         if self._indexed:
             raise ValueError("HashGrid.pack(): only an index-free grid (index=False) takes a word")
-        if not PACKED_POINTS or self.n_points == 0:
+        if not PACKED_POINTS or not 0 < self.n_points <= PACKET_POINTS:
             return False
         if not _is_word_array(word) or dr.width(word) != self.n_points:
             raise ValueError(f"HashGrid.pack(): `word` must be one mi.UInt32/Int32/Float of "
@@ -673,17 +681,13 @@ class HashGrid:
         def cond(cell, j, end, st):
             return (j < end) | more_cells(cell)
 
-        packed, points, order = self._packed, self._points, self._order
+        packed, order = self._packed, self._order
 
         def point(cell, j, end, free):
             """The point at the cursor: (there is one, it is inside, d2, x, w); w is the
             packet's fourth word (None for unpacked points)."""
             has_pt = (j < end) & free
-            if packed is not None:
-                q = dr.gather(mi.Vector4f, packed, j, has_pt)
-                x, w = mi.Point3f(q.x, q.y, q.z), dr.reinterpret_array(mi.UInt32, q.w)
-            else:
-                x, w = dr.gather(mi.Point3f, points, j, has_pt), None
+            x, w = self._read(j, has_pt)
             cj = self._cell_of(x)
             own = (cj.x == cell.x) & (cj.y == cell.y) & (cj.z == cell.z)
             d2 = dr.squared_norm(x - p)

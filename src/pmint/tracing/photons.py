@@ -173,8 +173,10 @@ class PhotonMap:
             return decode_flux(self._pair(j, mask)[1], self._scale)
         return decode_flux(dr.gather(type(self.flux_code), self.flux_code, j, mask), self._scale)
 
-    def gather_wi(self, j, mask=True) -> mi.Vector3f:
-        return oct_decode(self._wi_code(j, mask), WI_BITS)
+    def gather_wi(self, j, mask=True, code=None) -> mi.Vector3f:
+        """The directions of records ``j``; ``code``: their codes where a query over a packed
+        map's grid handed them (``range_query(word=True)``), None reads them."""
+        return oct_decode(self._wi_code(j, mask) if code is None else code, WI_BITS)
 
     def gather_nd(self, j, mask=True) -> mi.UInt32:
         """The packed normal | depth | caustic word (unpack_normal / unpack_depth)."""
@@ -211,17 +213,13 @@ class PhotonMap:
 
         Consumes this map (its arrays are released as their packed copies exist: 16 bytes
         per record above the map's 24 while it runs). Returns it unchanged where the grid
-        does not pack (``search.grid.PACKED_POINTS``) and above ``PACKET_POINTS`` records,
-        where the peak decides how large a pass fits in memory (as in
-        :meth:`in_grid_order`)."""
-        if len(self) == 0 or self.packed or len(self) > PACKET_POINTS:
+        does not pack (``HashGrid.pack``: not with ``search.grid.PACKED_POINTS`` false, nor
+        above ``PACKET_POINTS`` records, where the peak decides how large a pass fits in
+        memory, as in :meth:`in_grid_order`)."""
+        if len(self) == 0 or self.packed or not grid.pack(self.wi_code):
             return self
-        wi, self.wi_code = self.wi_code, None
-        self.position = None       # (the grid's arrays: it drops them once packed)
-        if not grid.pack(wi):
-            self.position, self.wi_code = grid.points, wi
-            return self
-        del wi
+        # (the positions were the grid's arrays, which it dropped once packed)
+        self.position = self.wi_code = None
         pairs = interleave([self.nd_code, self.flux_code], width=2)
         self.nd_code = self.flux_code = None
         return PhotonMap(None, None, None, None, self.n_paths, self.flux_scale, self.n_dropped,
