@@ -629,13 +629,16 @@ def test_selection_by_scatter_is_the_selection_by_gather(subset):
     assert np.array_equal(np.array(back["p"]), np.array(vals["p"])[:, src])
 
 
-@pytest.mark.parametrize("mode, max_depth", [("vcm", 12), ("bpt", 12), ("vcm", 4)])
-def test_buffer_regrowth_gives_the_same_image(mode, max_depth, monkeypatch):
+@pytest.mark.parametrize("mode, max_depth, scene_name", [
+    ("vcm", 12, "pool"), ("bpt", 12, "pool"), ("vcm", 4, "pool"), ("lt", 12, "cornell-box")])
+def test_buffer_regrowth_gives_the_same_image(mode, max_depth, scene_name, monkeypatch):
     """A light vertex buffer that overflows is grown and the light pass traced again: the
     image is the one a large enough buffer gives, and the same seed gives the same image,
-    bit for bit; max_depth 4 ends the sub-paths before Russian roulette."""
+    bit for bit; max_depth 4 ends the sub-paths before Russian roulette. Mode lt stores no
+    vertex, but its splats go to the buffer too (on the Cornell box: light tracing sees
+    nothing through the pool's water)."""
     from pmint.integrators.vcm import VCM
-    scene = load_scene("pool", res=24)
+    scene = load_scene(scene_name, res=24)
     retraced = []
 
     def run():
@@ -654,12 +657,14 @@ def test_buffer_regrowth_gives_the_same_image(mode, max_depth, monkeypatch):
     assert small.mean() > 0
 
 
-@pytest.mark.parametrize("mode", ["vcm", "bpt"])
+@pytest.mark.parametrize("mode", ["vcm", "bpt", "lt"])
 def test_same_seed_gives_the_same_image(mode):
     """Renders at one seed are bit-identical. The light tracer's splats into shared pixels
     were float atomic adds from two threads, in an order that changed from run to run (6
     of 6 re-renders like these differed, by 1-2 ulp, before they became fixed-point sums:
-    vcm._add_in_any_order). A race: on a one-core machine it would pass either way."""
+    vcm._add_in_any_order; mode lt, which stores no vertex, added them inside its loop
+    until 2026-12-24, and 4 of 4 re-renders differed). A race: on a one-core machine it
+    would pass either way."""
     scene = load_scene("cornell-box-spheres", res=64)
     integ = integrator(mode)
     first = np.array(mi.render(scene, integrator=integ, spp=4, seed=3))

@@ -74,7 +74,7 @@ from ..tracing.photons import SAFETY_MAX_DEPTH
 from ..tracing.rays import surface_offset
 from . import vcm_media as VM
 from .vcm_media import Vertex
-from .common import (RNG, Film, add_at, begin_render, iteration_count, plain_seed, seed_hash,
+from .common import (RNG, Film, begin_render, iteration_count, plain_seed, seed_hash,
                      while_active)
 from ..partial import Partial
 
@@ -345,11 +345,17 @@ class LightVertices:
 
     def __init__(self, partials: bool = False, media: bool = False, geometry=None):
         self.geometry = self.GEOMETRY if geometry is None else tuple(geometry)
-        # What merging reads first (the first four packets, in RGB and mono; with
-        # transmissive lobes the shape as well, next), then the rest.
-        t = {"wi": mi.Vector3f, "n": mi.Normal3f, "p": mi.Point3f, "beta": mi.Spectrum,
-             "dvcm": mi.Float, "dvm": mi.Float, "depth": mi.UInt32, "dvc": mi.Float}
-        for name in ("shape", "sh_frame", "n_s", "uv", "prim_index"):
+        # What merging reads first: the first three packets in RGB and mono (with
+        # transmissive lobes the shape as well, next); not the position, which the grid's
+        # query has read. Merging's copy of the records in grid order is then 48 B per
+        # vertex instead of 64 (speed within noise: 0.99-1.01x, one-process A/B over three
+        # scenes; bit-identical). Then what connections read too, then the rest.
+        t = {"wi": mi.Vector3f, "n": mi.Normal3f, "beta": mi.Spectrum, "dvcm": mi.Float,
+             "dvm": mi.Float, "depth": mi.UInt32}
+        if "shape" in self.geometry:
+            t["shape"] = self._TYPES["shape"]
+        t["p"], t["dvc"] = mi.Point3f, mi.Float
+        for name in ("sh_frame", "n_s", "uv", "prim_index"):
             if name in self.geometry:
                 t[name] = self._TYPES[name]
         t["bsdf"] = mi.BSDFPtr
@@ -832,12 +838,12 @@ class VCM(mi.SamplingIntegrator):
                                             table_size=self._table_size_v)
                     self._sorted_v = verts.select(
                         dr.gather(mi.UInt32, vols, self._grid_v.order),
-                        ("wi", "p", "beta", "dvcm", "dvm", "depth"))
+                        ("wi", "beta", "dvcm", "dvm", "depth"))
             if dr.width(surf):
                 grid = HashGrid(dr.gather(mi.Point3f, rec["p"], surf) if self._media else rec["p"],
                                 2.0 * r, table_size=self._table_size)
                 # What merging reads, in the grid's order (a cell's vertices are contiguous).
-                merge_fields = ("wi", "n", "p", "beta", "dvcm", "dvm", "depth") + \
+                merge_fields = ("wi", "n", "beta", "dvcm", "dvm", "depth") + \
                     (("shape",) if self._transmission else ())
                 order = dr.gather(mi.UInt32, surf, grid.order) if self._media else grid.order
                 self._sorted = verts.select(order, merge_fields)
@@ -933,9 +939,10 @@ class VCM(mi.SamplingIntegrator):
         """Trace the light sub-paths as ONE symbolic loop: connect each non-delta vertex to
         the camera (light tracing, splatted into the image after the loop) and store it.
 
-        Vertices go to a preallocated buffer through an atomic counter; when it overflows,
-        the pass is traced again with a larger buffer (its random numbers depend only on
-        the seed, so it is the same pass). The stored vertices are then put in (path, depth)
+        Vertices (and their light-tracing splats; in mode lt, which stores no vertex, the
+        splats alone) go to a preallocated buffer through an atomic counter; when it
+        overflows, the pass is traced again with a larger buffer (its random numbers depend
+        only on the seed, so it is the same pass). The stored vertices are then put in (path, depth)
         order, each path's at the prefix sum of the vertex counts of the paths before it (no
         sort): the counter's order depends on thread timing, and the light vertex cache
         must not, or a re-run of an iteration would not reproduce it."""
@@ -972,6 +979,11 @@ class VCM(mi.SamplingIntegrator):
         crop = mi.Vector2f(film.film.crop_offset())
         light_img = layers["light_tracing"]
         do_lt = bool(self.c_vc or self.mode == "lt")
+        # Light tracing's splats are kept (value, pixel) at the vertex's slot and added to
+        # the image after the loop in an order-independent sum (_add_in_any_order), so the
+        # same seed gives the same image; in mode lt too, which stores no vertex (its splats
+        # added by atomics inside the loop differed by an ulp between re-renders).
+        buffered = store or do_lt
         md = self.max_depth
         # A light vertex at depth d (segments from the light) needs d + 1 <= max_depth to
         # reach the camera; the sub-path continues while the next vertex can.
@@ -982,6 +994,7 @@ class VCM(mi.SamplingIntegrator):
         if store:
             buf = LightVertices(self._partials, bool(media), self._geometry)
             buf.records.allocate(cap)
+        if do_lt:
             splats = dr.empty(mi.Float, 4 * cap)    # light tracing: value, pixel
         cap_op = dr.opaque(mi.UInt32, cap)
         if media:
@@ -1014,9 +1027,10 @@ class VCM(mi.SamplingIntegrator):
             inv_cos = 1.0 / mis(dr.maximum(cos_in, 1e-12))
             dvcm, dvc, dvm = dvcm * g * inv_cos, dvc * inv_cos, dvm * inv_cos
             # ---------------------- store the vertex
-            if store:
+            if buffered:
                 slot = dr.scatter_inc(counter, mi.UInt32(0), smooth)
                 ok = smooth & (slot < cap_op)
+            if store:
                 depth_rec = depth
                 if self._transmission:
                     depth_rec = dr.select(_smooth_transmissive(bsdf), depth | _TRANS_BIT, depth)
@@ -1081,17 +1095,14 @@ class VCM(mi.SamplingIntegrator):
                 else:
                     vis = cam & ~scene.ray_test(si.spawn_ray_to(ds.p), cam)
                 pidx = mi.UInt32(pix.y) * w_img + mi.UInt32(pix.x)
-                if store:
-                    # Kept with the vertex and added to the image after the loop: random
-                    # atomic adds inside it measured slower than a packet store and one
-                    # kernel of adds.
-                    c = [value[i] for i in range(dr.size_v(mi.Spectrum))]
-                    c += [mi.Float(0.0)] * (3 - len(c))
-                    no_pixel = dr.select(vis, pidx, _NO_PIXEL)
-                    dr.scatter(splats, mi.Vector4f(*c, dr.reinterpret_array(mi.Float, no_pixel)),
-                               slot, ok)
-                else:
-                    add_at(light_img, value, pidx, vis)
+                # Kept at the vertex's slot and added to the image after the loop (above;
+                # random atomic adds inside it also measured slower than a packet store and
+                # one kernel of adds).
+                c = [value[i] for i in range(dr.size_v(mi.Spectrum))]
+                c += [mi.Float(0.0)] * (3 - len(c))
+                no_pixel = dr.select(vis, pidx, _NO_PIXEL)
+                dr.scatter(splats, mi.Vector4f(*c, dr.reinterpret_array(mi.Float, no_pixel)),
+                           slot, ok)
             # ---------------------- continue (eq. 34-36, the part known at scattering)
             capped |= valid & (depth >= max_d) & (md == -1)
             out = self._scatter(v, ctx, r, go, depth >= rr_depth, True, ray, beta, dvcm, dvc,
@@ -1117,18 +1128,19 @@ class VCM(mi.SamplingIntegrator):
         # between the kernels cost more than the tail.)
         out = while_active(state, body, labels, "pmint.vcm.light_path")
         capped, stored_per_path = out[2], out[9]
-        dr.eval(light_img, counter, capped, *((buf.records.data, stored_per_path, splats)
-                                              if store else ()))
+        dr.eval(light_img, counter, capped,
+                *((buf.records.data, stored_per_path) if store else ()),
+                *((splats,) if do_lt else ()))
         n_capped = dr.count(capped)
         n_stored = int(counter[0])
-        if store and do_lt and 0 < n_stored <= cap:
+        if do_lt and 0 < n_stored <= cap:
             sp = dr.gather(mi.Vector4f, splats, dr.arange(mi.UInt32, n_stored))
             pixel = dr.reinterpret_array(mi.UInt32, sp.w)
             _add_in_any_order(light_img, [sp[i] for i in range(dr.size_v(mi.Spectrum))],
                               pixel, pixel != _NO_PIXEL, n_stored)
             dr.eval(light_img)
         if not store or n_stored == 0 or n_stored > cap:
-            return LightVertices(), n_stored if store else 0, int(n_capped[0])
+            return LightVertices(), n_stored if buffered else 0, int(n_capped[0])
         # In (path, depth) order: path l's vertices from the prefix sum of the vertices per
         # path, each at its rank on the path; the records stay where the counter put them
         # (moving them measured 0.15 path samples), found through slot_of. The first
@@ -1556,12 +1568,12 @@ class VCM(mi.SamplingIntegrator):
         n_view = si.n * view_side
         limit = None if self.max_depth == -1 else dr.opaque(mi.UInt32, self.max_depth) - t_op
         trans = self._transmission
-        names = ("wi", "n", "p", "beta", "dvcm", "dvm", "depth") + (("shape",) if trans else ())
+        names = ("wi", "n", "beta", "dvcm", "dvm", "depth") + (("shape",) if trans else ())
         if trans:
             eye_trans = _smooth_transmissive(bsdf)
             eye_shape = dr.reinterpret_array(mi.UInt32, si.shape)
 
-        def term(i, d2, mask):
+        def term(i, d2, mask, x):
             rec = s.load(names, i, mask)
             wi_l = rec["wi"]
             same = dr.dot(wi_l, si.n) * view_side > 0
@@ -1581,7 +1593,7 @@ class VCM(mi.SamplingIntegrator):
             # Convex edges (as pmint.estimators.photon_term): a vertex on the inside of an
             # adjacent face passes the side test; it lies behind the viewer's tangent plane
             # and faces another way (a light in a closed box leaked round its edges).
-            ok &= (dr.dot(rec["n"], n_side) >= 0.5) | (dr.dot(rec["p"] - si.p, n_side) >= 0.0)
+            ok &= (dr.dot(rec["n"], n_side) >= 0.5) | (dr.dot(x - si.p, n_side) >= 0.0)
             if limit is not None:
                 ok &= depth_l <= limit
             beta_l, dvcm_l, dvm_l = rec["beta"], rec["dvcm"], rec["dvm"]
@@ -1596,8 +1608,9 @@ class VCM(mi.SamplingIntegrator):
             value = f_e * beta_l / (1.0 + w_light + w_cam)
             return dr.select(ok & dr.all(dr.isfinite(value), axis=0), value, 0.0)
 
+        # (x: the light vertex's position, as the query read it from the grid)
         acc, _ = grid.range_query(si.p, f["r"], term, mi.Spectrum(0.0), smooth,
-                                  sorted_index=True, scan=SCAN_HEAVY)
+                                  sorted_index=True, position=True, scan=SCAN_HEAVY)
         value = beta * acc * f["norm_vm"]
         return dr.select(smooth & dr.all(dr.isfinite(value), axis=0), value, 0.0)
 
@@ -1617,7 +1630,7 @@ class VCM(mi.SamplingIntegrator):
         pctx = VM.phase_context()
 
         def term(i, d2, mask):
-            rec = s.load(("wi", "p", "beta", "dvcm", "dvm", "depth"), i, mask)
+            rec = s.load(("wi", "beta", "dvcm", "dvm", "depth"), i, mask)
             wi_l = rec["wi"]
             ok = mi.Bool(mask)
             if limit is not None:
