@@ -16,7 +16,8 @@ by original index (the worst case), and with the queries in ``coherent_order`` a
 ``permute``d for ``sorted_index=True`` (what a caller can arrange).
 
 ``--knn-n`` (default 1 M, 0 skips) adds issue 12's k-NN figure: ``HashGrid.knn`` k = 50 over
-surface points (random and coherent query order, cell = 2 r_50 and r_max = 1.5 r_50 as above)
+surface points (random and coherent query order, r_max = 1.5 r_50, in grids of cells 2 r_50, as
+above and as issue 12 measured, and r_50, the cells the photonmapper builds for its k-NN)
 against ``scipy.spatial.cKDTree.query(k=50, workers=2)`` on the same data (``distance_upper_bound``
 = r_max, the same search), and the ratio. ``--cache-lookups`` (default 2 M, 0 skips) times the
 photonmapper's final-gather lookups (``estimators.cached_radiance``: the precomputed irradiance
@@ -125,11 +126,14 @@ def load_grid_modules(baseline):
     return out
 
 
-def bench_knn(n, nq, repeats, grids, k=50):
+def bench_knn(n, nq, repeats, grids, k=50, cells=(2.0, 1.0)):
     """Issue 12, item 3: HashGrid.knn against scipy's cKDTree on the same surface points.
 
-    With several grid classes (``--baseline``) the timed runs interleave them (best of
-    ``repeats`` rounds), so that machine load hits them alike."""
+    Two grids per class: cells of 2 r_50 (the setting of issue 12's figures) and of r_50,
+    the cells the photonmapper builds for its k-NN (``r_typ``, the k-NN distance at the
+    mean photon density; its first search stops at 1.5 r_typ, as r_max here). With several
+    grid classes (``--baseline``) the timed runs interleave them (best of ``repeats``
+    rounds), so that machine load hits them alike."""
     rng = np.random.default_rng(12)
     P = surface_points(rng, n)
     Q = surface_points(rng, nq)
@@ -137,36 +141,38 @@ def bench_knn(n, nq, repeats, grids, k=50):
     pos = mi.Point3f(*(mi.Float(c) for c in P.T))
     q = mi.Point3f(*(mi.Float(c) for c in Q.T))
     dr.eval(pos, q)
-    print(f"[knn k={k}: {n:,} surface points, {nq:,} queries, cell = 2 r_{k}, "
-          f"r_max = 1.5 r_{k} = {1.5 * r:.4g}]")
+    print(f"[knn k={k}: {n:,} surface points, {nq:,} queries, r_max = 1.5 r_{k} = {1.5 * r:.4g}; "
+          f"cells of {' and '.join(f'{c:g} r_{k}' for c in cells)} (2: issue 12's setting, "
+          f"1: the photonmapper's)]")
     cases = []
     for gname, cls in grids:
-        g = cls(pos, 2.0 * r)
-        perm = g.coherent_order(q)
-        qc = dr.gather(mi.Point3f, q, perm)
-        dr.eval(qc)
-        for order, qq in (("random", q), ("coherent", qc)):
-            def f(g=g, qq=qq):
-                rk, c = g.knn(qq, k, 1.5 * r)
-                dr.eval(rk, c)
-                return rk
-            cases.append((gname, order, f))
+        for cf in cells:
+            g = cls(pos, cf * r)
+            perm = g.coherent_order(q)
+            qc = dr.gather(mi.Point3f, q, perm)
+            dr.eval(qc)
+            for order, qq in (("random", q), ("coherent", qc)):
+                def f(g=g, qq=qq):
+                    rk, c = g.knn(qq, k, 1.5 * r)
+                    dr.eval(rk, c)
+                    return rk
+                cases.append(((gname, cf), order, f))
     best = {}
     for _, _, f in cases:  # warm-up (compilation)
         f()
     for _ in range(max(repeats, 1)):
-        for gname, order, f in cases:
+        for key, order, f in cases:
             _, t, c, _ = timed(f, 1)
-            if t < best.get((gname, order), (math.inf,))[0]:
-                best[(gname, order)] = (t, c)
+            if t < best.get((key, order), (math.inf,))[0]:
+                best[(key, order)] = (t, c)
     rk_random = {}
-    for gname, order, f in cases:
-        t, c = best[(gname, order)]
+    for key, order, f in cases:
+        t, c = best[(key, order)]
         rk, ks, _ = kernel_times(f)
         if order == "random":
-            rk_random[gname] = rk.numpy()
-        print(f"  HashGrid.knn [{gname:8s}] {order:8s} best {t:6.3f} s (cpu {c:6.3f} s) = "
-              f"{nq / t / 1e6:5.2f} M queries/s")
+            rk_random[key] = rk.numpy()
+        print(f"  HashGrid.knn [{key[0]:8s}] cell {key[1]:g} r_{k} {order:8s} best {t:6.3f} s "
+              f"(cpu {c:6.3f} s) = {nq / t / 1e6:5.2f} M queries/s")
         print_kernels(ks)
     try:
         from scipy.spatial import cKDTree
@@ -183,11 +189,11 @@ def bench_knn(n, nq, repeats, grids, k=50):
     dk = d[:, -1]
     ok = np.isfinite(dk)
     print(f"  cKDTree.query(k={k}, workers=2)  best {tk:6.3f} s = {nq / tk / 1e6:5.2f} M queries/s")
-    for gname, _ in grids:
-        err = np.abs(rk_random[gname][ok] - dk[ok]) / dk[ok]
-        print(f"  ratio HashGrid [{gname}] / cKDTree: random "
-              f"{tk / best[(gname, 'random')][0]:5.2f}x, coherent "
-              f"{tk / best[(gname, 'coherent')][0]:5.2f}x  (max rel. diff of r_k "
+    for key in dict.fromkeys(key for key, _, _ in cases):
+        err = np.abs(rk_random[key][ok] - dk[ok]) / dk[ok]
+        print(f"  ratio HashGrid [{key[0]}] cell {key[1]:g} r_{k} / cKDTree: random "
+              f"{tk / best[(key, 'random')][0]:5.2f}x, coherent "
+              f"{tk / best[(key, 'coherent')][0]:5.2f}x  (max rel. diff of r_k "
               f"{err.max():.1e} over {ok.sum():,} queries)")
 
 
