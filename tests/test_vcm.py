@@ -259,7 +259,7 @@ def test_radius_schedule():
 
 # ---------------------------------------------------------------------- kernels, stability
 
-@pytest.mark.parametrize("mode", ["vcm", "bpt"])
+@pytest.mark.parametrize("mode", ["vcm", "bpt", "lt", "bpm"])
 def test_no_kernels_compiled_after_first_iteration(mode):
     scene = load_scene("cornell-box-spheres", res=16)
     assert_no_kernels_after_first_iteration(scene, integrator(mode), spp=6)
