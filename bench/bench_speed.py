@@ -22,7 +22,11 @@ the figure least sensitive to other processes on the machine. The targets of iss
 prints vcm's and bdpt's iteration over path + ptracer, Mitsuba's own kernels for bdpt's two
 kinds of sub-path: a light path per pixel with a camera connection per vertex (bdpt's light
 pass without storing its vertices), an eye path per pixel with next event estimation (bdpt's
-eye pass without its connections). ``--integrators ...,sppm``
+eye pass without its connections). ``lt`` and ``pt`` in ``--integrators`` time pmint's own
+one-sided modes of vcm (``mode="lt"``: light paths with their camera connections, no vertex
+stored; ``mode="pt"``: eye paths with next events, no connections) and print bdpt's and vcm's
+iteration over their sum: what the vertex records, the connections and merging add to
+pmint's two kinds of sub-path. ``--integrators ...,sppm``
 times one sppm iteration of 250 K photon paths too, against issue #12's target for it:
 at most 2 x path's render plus the time of tracing the 250 K photon paths alone (timed in
 the same turns); its summary ratio is scaled so that 2 is the target, like the others.
@@ -53,6 +57,8 @@ except ImportError:
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 TARGETS = {"vcm": 3.0, "bdpt": 2.5}
+#: pmint's one-sided modes of vcm, timed as floors of bdpt's two passes (no target).
+FLOORS = {"lt": "lt", "pt": "pt"}
 #: sppm's target (issue #12, item 2): one iteration of SPPM_PHOTONS photon paths within
 #: 2 x path's 1-spp render plus the time of tracing those photons alone.
 SPPM_PHOTONS = 250_000
@@ -157,9 +163,11 @@ def main():
     summary = []
     for name in args.scenes.split(","):
         scene = load_scene(name, res=args.res, max_depth=str(args.max_depth))
-        integ = {n: mi.load_dict({"type": base(n), "max_depth": args.max_depth,
+        integ = {n: mi.load_dict({"type": "vcm" if base(n) in FLOORS else base(n),
+                                  "max_depth": args.max_depth,
                                   **({"photon_count": SPPM_PHOTONS} if base(n) == "sppm"
-                                     else {})})
+                                     else {}),
+                                  **({"mode": FLOORS[base(n)]} if base(n) in FLOORS else {})})
                  for n in names}
         trace = []   # sppm: its photon pass alone, timed in the same turns
 
@@ -197,7 +205,7 @@ def main():
         print(f"  {'':10s} {'iter ms':>8s} {'[min-max]':>16s} {'iter/path':>10s} "
               f"{'render/path':>12s} {'CPU/path':>9s}")
         for n in names:
-            target = TARGETS.get(getattr(integ[n], "NAME", n))
+            target = None if base(n) in FLOORS else TARGETS.get(getattr(integ[n], "NAME", n))
             tgt = f"  (target <= {target:g}x)" if target else ""
             spread = f"[{min(iters[n]) * 1e3:.1f}-{max(iters[n]) * 1e3:.1f}]"
             r_it, r_w, r_c = rel(iters, n), rel(times, n), rel(cpu, n)
@@ -223,6 +231,12 @@ def main():
                     i / (p + q) for i, p, q in zip(x[n], x["path"], x["ptracer"]))
                 print(f"  {'':10s} over path + ptracer: iteration {over(iters):.2f}, "
                       f"render {over(times):.2f}")
+            if n in ("vcm", "bdpt") and "lt" in names and "pt" in names:
+                # pmint's own one-sided passes (same turns): what records, connections (and
+                # merging) add to them.
+                own = statistics.median(i / (a + b) for i, a, b in
+                                        zip(iters[n], iters["lt"], iters["pt"]))
+                print(f"  {'':10s} over pmint's lt + pt: iteration {own:.2f}")
         if args.kernels:
             for n in names:
                 layout(n)
