@@ -2,7 +2,7 @@
 
 Run:  python bench/bench_speed.py [--res 256] [--max-depth 10] [--repeats 7]
                                   [--scenes cornell-box,cornell-box-spheres,pool]
-                                  [--integrators vcm,bdpt,ptracer,sppm] [--kernels 6]
+                                  [--integrators vcm,bdpt,ptracer,lt,pt,sppm] [--kernels 6]
                                   [--baseline REV] [--variant llvm_ad_rgb]
 
 ``--baseline REV`` also times ``src/pmint/integrators/vcm.py`` as it was at git revision REV
