@@ -456,10 +456,11 @@ def test_vertex_layout_keeps_what_the_scene_s_bsdfs_read():
 
 
 def test_stats_report_the_bytes_of_a_light_vertex():
-    """96 B of record and 16 B of camera splat per stored vertex on the Cornell box; none
-    where no vertex is stored (mode pt)."""
+    """96 B of record and 16 B of camera splat per stored vertex on the Cornell box; the
+    record alone where nothing splats (mode bpm), the splat alone where no vertex is stored
+    (mode lt), none in mode pt."""
     box = load_scene("cornell-box", res=8)
-    for mode, want in (("bpt", 112), ("vcm", 112), ("pt", 0)):
+    for mode, want in (("bpt", 112), ("vcm", 112), ("bpm", 96), ("lt", 16), ("pt", 0)):
         integ = mi.load_dict({"type": "vcm", "mode": mode, "max_depth": 4})
         mi.render(box, integrator=integ, spp=1)
         assert integ.stats["light_vertex_bytes"] == want, mode

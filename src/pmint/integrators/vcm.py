@@ -556,7 +556,7 @@ class VCM(mi.SamplingIntegrator):
     (integrators/vcm_media.py). The image is developed per pixel with a box
     filter (light tracing splats into the pixel its ray hits), whatever the film's filter.
     :attr:`stats` says what the last render did (``light_vertex_bytes``: the memory of one
-    stored light vertex, its record and its camera splat); :attr:`partial` holds its
+    light vertex, its record and its camera splat, the splat alone in mode lt); :attr:`partial` holds its
     mergeable result (:meth:`render_partial` renders a range of global iterations).
 
     .. tabs::
@@ -706,10 +706,12 @@ class VCM(mi.SamplingIntegrator):
         times, done, stopped_by = [], 0, "iterations"
         counts = {"light_vertices": 0, "paths_capped": 0, "nonfinite_dropped": 0,
                   "passes_retraced": 0}
-        # Bytes a stored light vertex takes: its record and its camera splat (4 floats).
-        vertex_bytes = 4 * (LightVertices(self._partials, bool(self._media),
-                                          self._geometry).records.stride + 4) \
-            if self.c_vc or self.c_vm else 0
+        # Bytes a light vertex takes: its record (where connections or merging read it) and
+        # its camera splat (4 floats, wherever light tracing splats: mode lt keeps only it).
+        vertex_bytes = (4 * LightVertices(self._partials, bool(self._media),
+                                          self._geometry).records.stride
+                        if self.c_vc or self.c_vm else 0) + \
+            (16 if self.c_vc or self.mode == "lt" else 0)
         while n_max is None or done < n_max:
             t_it = time.perf_counter()
             it = first + done
