@@ -556,8 +556,9 @@ class VCM(mi.SamplingIntegrator):
     (integrators/vcm_media.py). The image is developed per pixel with a box
     filter (light tracing splats into the pixel its ray hits), whatever the film's filter.
     :attr:`stats` says what the last render did (``light_vertex_bytes``: the memory of one
-    light vertex, its record and its camera splat, the splat alone in mode lt); :attr:`partial` holds its
-    mergeable result (:meth:`render_partial` renders a range of global iterations).
+    light vertex, its record and its camera splat, the splat alone in mode lt);
+    :attr:`partial` holds its mergeable result (:meth:`render_partial` renders a range of
+    global iterations).
 
     .. tabs::
 
