@@ -617,6 +617,17 @@ class VCM(mi.SamplingIntegrator):
     def mis(self, x):
         return dr.square(x) if self.heuristic == "power" else x
 
+    @property
+    def _stores_vertices(self) -> bool:
+        """Whether the light pass keeps its vertices (connections or merging read them)."""
+        return bool(self.c_vc or self.c_vm)
+
+    @property
+    def _light_traces(self) -> bool:
+        """Whether light sub-paths splat into the image through camera connections (bpt,
+        vcm, lt): the splats go to the light pass's buffer (:meth:`_light_pass`)."""
+        return bool(self.c_vc or self.mode == "lt")
+
     # ------------------------------------------------------------------ entry points
     def aov_names(self):
         if not self.techniques:
@@ -711,8 +722,7 @@ class VCM(mi.SamplingIntegrator):
         # its camera splat (4 floats, wherever light tracing splats: mode lt keeps only it).
         vertex_bytes = (4 * LightVertices(self._partials, bool(self._media),
                                           self._geometry).records.stride
-                        if self.c_vc or self.c_vm else 0) + \
-            (16 if self.c_vc or self.mode == "lt" else 0)
+                        if self._stores_vertices else 0) + (16 if self._light_traces else 0)
         while n_max is None or done < n_max:
             t_it = time.perf_counter()
             it = first + done
@@ -949,7 +959,7 @@ class VCM(mi.SamplingIntegrator):
         order, each path's at the prefix sum of the vertex counts of the paths before it (no
         sort): the counter's order depends on thread timing, and the light vertex cache
         must not, or a re-run of an iteration would not reproduce it."""
-        store = bool(self.c_vc or self.c_vm)
+        store = self._stores_vertices
         cap = self._capacity or math.ceil(self.INITIAL_CAPACITY * n_light)
         for _attempt in range(4):
             verts, n_stored, capped = self._trace_light(scene, film, seed, n_light, layers,
@@ -981,7 +991,7 @@ class VCM(mi.SamplingIntegrator):
         w_img, h_img = (int(c) for c in film.size)
         crop = mi.Vector2f(film.film.crop_offset())
         light_img = layers["light_tracing"]
-        do_lt = bool(self.c_vc or self.mode == "lt")
+        do_lt = self._light_traces
         # Light tracing's splats are kept (value, pixel) at the vertex's slot and added to
         # the image after the loop in an order-independent sum (_add_in_any_order), so the
         # same seed gives the same image; in mode lt too, which stores no vertex (its splats

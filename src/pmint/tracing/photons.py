@@ -240,6 +240,10 @@ class PhotonMap:
             return self.gather_flux(self._all())
         return decode_flux(self.flux_code, self._scale)
 
+    def _nd_codes(self) -> mi.UInt32:
+        """Every record's normal | depth | caustic word (a copy where the map is packed)."""
+        return self.gather_nd(self._all()) if self.packed else self.nd_code
+
     @property
     def wi(self) -> mi.Vector3f:
         return oct_decode(self._wi_code(self._all(), True) if self.packed else self.wi_code,
@@ -247,15 +251,15 @@ class PhotonMap:
 
     @property
     def normal(self) -> mi.Normal3f:
-        return unpack_normal(self.gather_nd(self._all()) if self.packed else self.nd_code)
+        return unpack_normal(self._nd_codes())
 
     @property
     def depth(self) -> mi.UInt32:
-        return unpack_depth(self.gather_nd(self._all()) if self.packed else self.nd_code)
+        return unpack_depth(self._nd_codes())
 
     @property
     def caustic(self) -> mi.Bool:
-        return unpack_caustic(self.gather_nd(self._all()) if self.packed else self.nd_code)
+        return unpack_caustic(self._nd_codes())
 
     def select(self, mask) -> "PhotonMap":
         """The records where ``mask`` holds (same bookkeeping; unpacked)."""
